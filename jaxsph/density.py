@@ -1,0 +1,73 @@
+"""Density: summation, normalised summation, continuity (Sobieski 2024, 'Gestosc').
+
+Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
+``grad_i W_ij = F_ij x_ij``.  Self contributions m_i W(0, h_i) are included.
+
+* ``summation``:            rho_i = sum_j m_j W_ij                 (Monaghan 1992, eq. 2.7)
+* ``normalised_summation``: rho_i = sum_j m_j W_ij / sum_j (m_j/rho_j) W_ij
+  (Randles & Libersky 1996; Chen et al. 1999).  The notes print m_j/rho_i in the
+  denominator, which would make the ratio equal rho_i identically; rho_j (the density
+  of the previous step) is the published form.
+* ``continuity``:           d rho_i/dt = sum_j m_j v_ij . grad_i W_ij   (Monaghan 1992, 2.10)
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .terms import Contribution
+
+__all__ = ["summation", "normalised_summation", "continuity", "SUMMATIONS",
+           "solve_h_and_density"]
+
+
+def summation(pairs, m, rho_prev, W, w_self):
+    return pairs.sum(pairs.at_j(m) * W) + m * w_self
+
+
+def normalised_summation(pairs, m, rho_prev, W, w_self):
+    num = pairs.sum(pairs.at_j(m) * W) + m * w_self
+    den = pairs.sum(pairs.at_j(m / rho_prev) * W) + m / rho_prev * w_self
+    return num / den
+
+
+SUMMATIONS = {"summation": summation, "normalised_summation": normalised_summation}
+
+
+def continuity(ctx) -> Contribution:
+    return Contribution(rho=ctx.j("m") * ctx.F * ctx.vr)
+
+
+def solve_h_and_density(pairs, kern, m, h0, params, cfg):
+    """Solve rho_i = sum_j m_j W(r_ij, h_i) with h_i = a (m_i/rho_i)^(1/d) by Newton steps.
+
+    Newton on f(h) = rho_sum(h) - rho_h(h), rho_h = m (a/h)^d (Price 2012, sec. 3.1),
+    from the previous h (a good guess: h changes little per step).  Returns
+    h, rho, Omega, W(r_ij, h_i), F(r_ij, h_i).
+    """
+    d = cfg.dim
+    a = params.h_factor
+    mj = pairs.at_j(m)
+    zero = jnp.zeros_like(m)
+
+    def sums(h):
+        hi = pairs.at_i(h)
+        w, f, dwdh = _own(kern, pairs.r, hi, cfg)
+        w0 = kern.w(zero, h, d)
+        dw0 = kern.dw_dh(zero, h, d)
+        return (pairs.sum(mj * w) + m * w0, pairs.sum(mj * dwdh) + m * dw0, w, f)
+
+    h = h0
+    for _ in range(cfg.newton_iterations):
+        rho_s, drho_dh, _, _ = sums(h)
+        rho_h = m * (a / h) ** d
+        fval = rho_s - rho_h
+        dfdh = drho_dh + d * rho_h / h
+        h = jnp.clip(h - fval / dfdh, 0.7 * h, 1.3 * h)
+    rho, drho_dh, w, f = sums(h)
+    omega = 1.0 + h / (d * rho) * drho_dh
+    return h, rho, omega, w, f
+
+
+def _own(kern, r, h, cfg):
+    from .smoothing import own_kernel
+    return own_kernel(kern, r, h, cfg)

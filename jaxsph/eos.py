@@ -1,0 +1,95 @@
+"""Equations of state p(rho, u) and their sound speeds c(rho, u).
+
+Symbols: ``rho`` density, ``rho0`` reference density, ``u`` specific internal energy,
+``gamma`` polytropic exponent, ``c0`` reference sound speed, ``R_u T / M`` the gas
+constant term (``Params.gas_rt_m``).  Equations from the lecture notes (Sobieski 2024,
+'Rownanie stanu'):
+
+* ``ideal_gas``:  p = (rho/rho0 - 1) R_u T / M    (relative ideal gas, isothermal);
+  c^2 = R_u T / M.
+* ``gamma_law``:  p = (gamma - 1) rho u           (needs the energy equation);
+  c = sqrt(gamma p / rho) = sqrt(gamma (gamma - 1) u).
+* ``tait``:       p = B [(rho/rho0)^gamma - 1],  B = c0^2 rho0 / gamma  (Monaghan 1994,
+  after Batchelor 1967; gamma = 7 for water); c = c0 (rho/rho0)^((gamma-1)/2).
+* ``linear``:     p = c0^2 rho; c = c0 (the notes' 'p = c^2 rho').
+"""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax.numpy as jnp
+
+__all__ = ["EquationOfState", "EOS", "get", "sound_speed_rule"]
+
+
+class EquationOfState(NamedTuple):
+    pressure: Callable  # (rho, u, params) -> p
+    sound_speed: Callable  # (rho, u, params) -> c
+    needs_energy: bool
+    reference: str
+
+
+def _ideal_p(rho, u, prm):
+    return (rho / prm.rho0 - 1.0) * prm.gas_rt_m
+
+
+def _ideal_c(rho, u, prm):
+    return jnp.sqrt(prm.gas_rt_m) * jnp.ones_like(rho)
+
+
+def _gamma_p(rho, u, prm):
+    return (prm.gamma - 1.0) * rho * u
+
+
+def _gamma_c(rho, u, prm):
+    return jnp.sqrt(jnp.maximum(prm.gamma * (prm.gamma - 1.0) * u, 0.0))
+
+
+def _tait_p(rho, u, prm):
+    b = prm.c0**2 * prm.rho0 / prm.gamma
+    return b * ((rho / prm.rho0) ** prm.gamma - 1.0)
+
+
+def _tait_c(rho, u, prm):
+    return prm.c0 * (rho / prm.rho0) ** (0.5 * (prm.gamma - 1.0))
+
+
+def _linear_p(rho, u, prm):
+    return prm.c0**2 * rho
+
+
+def _linear_c(rho, u, prm):
+    return prm.c0 * jnp.ones_like(rho)
+
+
+EOS: dict[str, EquationOfState] = {
+    "ideal_gas": EquationOfState(_ideal_p, _ideal_c, False, "relative ideal gas (Sobieski 2024)"),
+    "gamma_law": EquationOfState(_gamma_p, _gamma_c, True, "p = (gamma-1) rho u (Monaghan 1992)"),
+    "tait": EquationOfState(_tait_p, _tait_c, False, "Tait / Cole (Monaghan 1994, Batchelor 1967)"),
+    "linear": EquationOfState(_linear_p, _linear_c, False, "p = c^2 rho (Sobieski 2024)"),
+}
+
+
+def get(name: str) -> EquationOfState:
+    try:
+        return EOS[name]
+    except KeyError:
+        raise KeyError(f"unknown EOS {name!r}; known: {', '.join(EOS)}") from None
+
+
+def sound_speed_rule(rule: str, *, v_max: float | None = None, g: float | None = None,
+                     depth: float | None = None, factor: float = 10.0) -> float:
+    """The notes' rules of thumb for c0 in weakly-compressible SPH.
+
+    ``'velocity'``: c0 = factor * v_max;  ``'depth'``: c0 = factor * sqrt(g H).
+    With factor = 10 the density varies by about 1% (Mach 0.1).
+    """
+    if rule == "velocity":
+        if not v_max or v_max <= 0:
+            raise ValueError("sound-speed rule 'velocity' needs v_max > 0")
+        return factor * v_max
+    if rule == "depth":
+        if not g or not depth or g <= 0 or depth <= 0:
+            raise ValueError("sound-speed rule 'depth' needs gravity and a depth H > 0")
+        return factor * (g * depth) ** 0.5
+    raise ValueError(f"unknown sound-speed rule {rule!r}; known: velocity, depth")

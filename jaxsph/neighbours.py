@@ -1,0 +1,134 @@
+"""Neighbour lists from jax-md, with a static cut-off, overflow handling and checks.
+
+The cut-off is static: pairs closer than kappa * h_max + skin are listed, with h_max
+the largest smoothing length the run allows (so h can be differentiated: it only acts
+through the kernel, the pair set is piecewise constant in h).  No pair within
+kappa * h_max can be missing while every particle has moved less than skin/2 since the
+build.  jaxsph calls jax-md's update once per block of ``rebuild_every`` steps; jax-md
+rebuilds when some particle has moved more than skin/4 (its r_cutoff is kappa h_max +
+skin/2 and its dr_threshold skin/2), which leaves skin/4 for the steps of the block,
+and every step checks the skin/2 limit, so a missed pair never goes unnoticed.
+
+Positions are shifted by the domain's lower corner so that jax-md's cell list sees
+[0, L).  On non-periodic axes the cell list wraps (jax-md takes cell indices modulo the
+cell count), which only adds candidates: the distance test uses the minimum image on
+periodic axes alone, so pairs stay exact.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._jaxmd import partition
+from .kernels import get as get_kernel
+from .pairs import displacement_fn
+
+__all__ = ["NeighbourSearch", "cutoff", "make", "with_capacity", "uses_cell_list",
+           "CAPACITY_STEP"]
+
+#: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
+CAPACITY_STEP = 0.25
+
+
+def cutoff(cfg) -> float:
+    return get_kernel(cfg.kernel).kappa * cfg.h_max + cfg.skin
+
+
+def cell_box(cfg) -> np.ndarray:
+    """The box jax-md's cell list sees: the domain, with a margin of one cut-off on
+    free axes so particles that leave the domain a little keep their own cells."""
+    rc = cutoff(cfg)
+    return np.array([(h - l) + (0.0 if p else 2.0 * rc)
+                     for l, h, p in zip(cfg.lo, cfg.hi, cfg.periodic)], dtype=np.float64)
+
+
+def cell_origin(cfg) -> np.ndarray:
+    rc = cutoff(cfg)
+    return np.array([l - (0.0 if p else rc) for l, p in zip(cfg.lo, cfg.periodic)])
+
+
+def uses_cell_list(cfg) -> bool:
+    """jax-md uses a cell list only when the box is at least 3 cells wide on every axis
+    (cell size >= cut-off); otherwise it goes all-pairs (N^2 memory) without a word."""
+    return bool(np.all(cutoff(cfg) < cell_box(cfg) / 3.0))
+
+
+@dataclass(frozen=True)
+class NeighbourSearch:
+    """allocate(x) -> list, update(x, list) -> list; ``shift`` maps x into the cell box."""
+
+    fns: object
+    origin: np.ndarray
+    cfg: object
+
+    def shift(self, x):
+        return x - jnp.asarray(self.origin, x.dtype)
+
+    def allocate(self, x, capacity: int | None = None):
+        nbrs = self.fns.allocate(self.shift(x))
+        if capacity is not None:
+            nbrs = with_capacity(nbrs, capacity, x.shape[0])
+        return nbrs
+
+    def update(self, x, nbrs):
+        return self.fns.update(self.shift(x), nbrs)
+
+
+def _fmt(cfg):
+    return {"sparse": partition.NeighborListFormat.Sparse,
+            "dense": partition.NeighborListFormat.Dense}[cfg.neighbour_format]
+
+
+def make(cfg, *, warn: bool = True, capacity_multiplier: float = 1.25) -> NeighbourSearch:
+    """The jax-md neighbour list for ``cfg`` (r_cutoff = kappa h_max, dr_threshold = skin).
+
+    ``capacity_multiplier`` also sets the cell list's spare room per cell; the run
+    raises it after an overflow.  jax-md has no 1D cell list, so 1D runs use all pairs.
+    """
+    disp = displacement_fn(cfg)
+    box = cell_box(cfg)
+    all_pairs = cfg.dim == 1 or not uses_cell_list(cfg)
+    if warn and all_pairs:
+        why = ("jax-md has no cell list in 1D" if cfg.dim == 1 else
+               f"the domain is narrower than 3 neighbour cut-offs ({cutoff(cfg):.4g}) on "
+               f"some axis")
+        warnings.warn(f"{why}, so the neighbour list is built from all pairs "
+                      f"(time and memory ~ N^2 per rebuild)", RuntimeWarning, stacklevel=2)
+    fns = partition.neighbor_list(
+        disp, jnp.asarray(box), get_kernel(cfg.kernel).kappa * cfg.h_max + 0.5 * cfg.skin,
+        dr_threshold=0.5 * cfg.skin, capacity_multiplier=capacity_multiplier,
+        disable_cell_list=all_pairs, format=_fmt(cfg))
+    return NeighbourSearch(fns, cell_origin(cfg), cfg)
+
+
+def rounded_capacity(occupancy: int, n: int, dense: bool, factor: float = 1.25) -> int:
+    """A capacity >= factor * occupancy rounded up (per particle) to CAPACITY_STEP steps."""
+    if dense:
+        return int(math.ceil(occupancy * factor))
+    per = occupancy * factor / max(n, 1)
+    per = math.ceil(per / CAPACITY_STEP) * CAPACITY_STEP
+    return int(per * n)
+
+
+def with_capacity(nbrs, capacity: int, n: int):
+    """The same list padded (with index N) to ``capacity`` pairs (sparse) or neighbours
+    per row (dense), so later updates keep that static size."""
+    idx = nbrs.idx
+    cur = idx.shape[-1]
+    if capacity <= cur:
+        return nbrs
+    pad = [(0, 0)] * (idx.ndim - 1) + [(0, capacity - cur)]
+    idx = jnp.pad(idx, pad, constant_values=n)
+    return nbrs.set(idx=idx, max_occupancy=capacity)
+
+
+def occupancy(nbrs, n: int) -> int:
+    """Pairs in use (sparse) or the largest row (dense)."""
+    idx = np.asarray(nbrs.idx)
+    if idx.shape[0] == 2 and nbrs.format != partition.NeighborListFormat.Dense:
+        return int(np.sum(idx[0] < n))
+    return int(np.max(np.sum(idx < n, axis=1)))

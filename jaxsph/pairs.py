@@ -1,0 +1,107 @@
+"""One pass over neighbour pairs: geometry, gathers and reductions.
+
+A neighbour list gives pairs (i, j).  :class:`Pairs` holds, for every pair, the
+minimum-image separation x_ij = x_i - x_j per component, r_ij = |x_ij| and a mask of
+real (non-padding) pairs, and knows how to gather per-particle data at i or j and how
+to sum a per-pair quantity back onto i:  ``sum_j q_ij``.
+
+Two jax-md formats are supported (``Config.neighbour_format``):
+
+* ``'sparse'``: idx has shape (2, M) = (receivers i, senders j); padding entries are N.
+  Reduction: one ``segment_sum`` over i.
+* ``'dense'``: idx has shape (N, K): row i lists its neighbours j; padding entries are N.
+  Reduction: a row sum (no scatter), gathers at i are broadcasts.
+
+Both hold every pair in both directions, so a term is written once as 'the contribution
+of j to i', as in the literature.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Pairs", "displacement_fn", "minimum_image"]
+
+
+def minimum_image(d, length, periodic: bool):
+    """d - L round(d / L) on a periodic axis, d otherwise."""
+    if not periodic:
+        return d
+    return d - length * jnp.round(d / length)
+
+
+def displacement_fn(cfg):
+    """x_a - x_b with the minimum image on periodic axes (a jax-md displacement)."""
+    length = np.array([b if p else 1.0 for b, p in zip(cfg.box, cfg.periodic)])
+    per = np.array([1.0 if p else 0.0 for p in cfg.periodic])
+
+    def displacement(ra, rb, **unused):
+        d = ra - rb
+        if not per.any():
+            return d
+        L = jnp.asarray(length, d.dtype)
+        return d - per.astype(d.dtype) * L * jnp.round(d / L)
+
+    return displacement
+
+
+@dataclass(frozen=True)
+class Pairs:
+    i: jax.Array
+    j: jax.Array
+    mask: jax.Array
+    dx: tuple  # per-component x_i - x_j
+    r2: jax.Array
+    r: jax.Array
+    n: int
+    dense: bool
+
+    @classmethod
+    def build(cls, x, idx, cfg) -> "Pairs":
+        n = x.shape[0]
+        dense = cfg.neighbour_format == "dense"
+        if dense:
+            i = jnp.arange(n, dtype=idx.dtype)[:, None]
+            j = idx
+        else:
+            i, j = idx[0], idx[1]
+        mask = j < n
+        if cfg.layout == "soa":
+            comps = [x[:, k] for k in range(cfg.dim)]
+            if dense:
+                dx = [c[:, None] - c[j] for c in comps]
+            else:
+                dx = [c[i] - c[j] for c in comps]
+        else:  # rows of (N, d)
+            xi = x[:, None, :] if dense else x[i]
+            d = xi - x[j]
+            dx = [d[..., k] for k in range(cfg.dim)]
+        dx = tuple(minimum_image(d, cfg.box[k], cfg.periodic[k]) for k, d in enumerate(dx))
+        r2 = sum(d * d for d in dx)
+        ok = mask & (r2 > 0)
+        # double where: no NaN in the gradient of sqrt at padding or coincident pairs
+        r = jnp.where(ok, jnp.sqrt(jnp.where(ok, r2, 1.0)), 0.0)
+        return cls(i, j, mask, dx, r2, r, n, dense)
+
+    def at_i(self, a):
+        """Per-particle array gathered at the receiver i of every pair."""
+        return a[:, None] if self.dense else a[self.i]
+
+    def at_j(self, a):
+        """Per-particle array gathered at the sender j of every pair."""
+        return a[self.j]
+
+    def sum(self, q):
+        """sum_j q_ij onto every i (padding pairs contribute nothing)."""
+        q = jnp.where(self.mask, q, 0.0)
+        if self.dense:
+            return jnp.sum(q, axis=1)
+        return jax.ops.segment_sum(q, self.i, num_segments=self.n)
+
+    def dot(self, a_comps_i, a_comps_j):
+        """(a_i - a_j) . x_ij for per-component per-particle arrays a."""
+        return sum((self.at_i(ai) - self.at_j(aj)) * d
+                   for ai, aj, d in zip(a_comps_i, a_comps_j, self.dx))

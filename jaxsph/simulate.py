@@ -1,0 +1,306 @@
+"""The time loop, on three levels.
+
+1. Python, per output frame (:class:`Simulation`): runs one compiled chunk, reads the
+   guard flags once, writes the frame, shows progress; after a neighbour-list overflow
+   it rolls back to the chunk's start, re-allocates a larger list and re-runs the chunk.
+2. ``lax.scan`` over blocks: the neighbour list is updated once per block (jax-md
+   rebuilds it when some particle has moved more than skin/2 since the last build).
+3. ``lax.scan`` over the ``rebuild_every`` steps of a block with a fixed list.
+
+:func:`make_rollout` is the same loop as one pure function of (state, params) for
+``jax.grad`` / ``jax.vmap``, with the block wrapped in ``jax.checkpoint`` on request.
+
+Guard flags (a uint8 bit set carried through the scan; :data:`FLAGS`):
+neighbour overflow, non-finite values, skin exceeded within a block (a pair may have
+been missed), smoothing length beyond the cut-off's h_max.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time as _time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import integrators, neighbours
+from .integrators import Carry
+from .pairs import displacement_fn
+from .rhs import make_rhs
+from .state import Config, Params, State
+
+__all__ = ["FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
+           "Simulation", "describe_flags"]
+
+OVERFLOW, NONFINITE, SKIN, H_RANGE = 1, 2, 4, 8
+FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
+         SKIN: "particle moved more than half the skin within a block",
+         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)"}
+
+
+def describe_flags(flags: int) -> str:
+    return ", ".join(msg for bit, msg in FLAGS.items() if flags & bit) or "none"
+
+
+class SimulationError(RuntimeError):
+    """A run stopped by a guard: carries step, time, quantity and particles."""
+
+    def __init__(self, message, *, step=None, time=None, quantity=None, particles=()):
+        super().__init__(message)
+        self.step, self.time, self.quantity, self.particles = step, time, quantity, particles
+
+
+def _state_flags(state: State, cfg: Config):
+    bad = ~jnp.all(jnp.isfinite(state.x)) | ~jnp.all(jnp.isfinite(state.v))
+    bad = bad | ~jnp.all(jnp.isfinite(state.rho)) | jnp.any(state.rho <= 0)
+    if state.u is not None:
+        bad = bad | ~jnp.all(jnp.isfinite(state.u))
+    flags = jnp.where(bad, NONFINITE, 0).astype(jnp.uint8)
+    if state.h is not None:
+        over = jnp.any(state.h > cfg.h_max * (1.0 + 1e-6))
+        flags = flags | jnp.where(over, H_RANGE, 0).astype(jnp.uint8)
+    return flags
+
+
+def _wrap_periodic(cfg: Config):
+    """Carry -> Carry with positions on periodic axes folded back into [lo, hi)."""
+    if not any(cfg.periodic):
+        return lambda carry: carry
+    lo = np.array(cfg.lo)
+    box = np.array(cfg.box)
+    per = np.array(cfg.periodic)
+
+    def wrap(carry):
+        x = carry.state.x
+        folded = lo + jnp.mod(x - lo, box)
+        x = jnp.where(per, folded, x).astype(x.dtype)
+        return dataclasses.replace(carry, state=dataclasses.replace(carry.state, x=x))
+
+    return wrap
+
+
+def make_step(cfg: Config):
+    """step(carry, idx, params) -> carry: one time step with a fixed neighbour list."""
+    rhs = make_rhs(cfg)
+    integ = integrators.get(cfg)
+
+    def init(state, params, idx):
+        return integ.init(state, lambda s: rhs(s, params, idx))
+
+    def step(carry, idx, params):
+        return integ.step(carry, lambda s: rhs(s, params, idx), params.dt)
+
+    return init, step, rhs
+
+
+def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none"):
+    """chunk(carry, nbrs, params, step0) -> (carry, nbrs, flags, first_bad_step).
+
+    ``n_blocks`` blocks of ``cfg.rebuild_every`` steps.  ``checkpoint``: 'none',
+    'step' (remat every step), 'block' (remat every block) for reverse mode.
+    """
+    _, step, _ = make_step(cfg)
+    k = cfg.rebuild_every
+    disp = displacement_fn(cfg)
+    half_skin2 = (0.5 * cfg.skin) ** 2
+    if checkpoint == "step":
+        step = jax.checkpoint(step)
+    wrap = _wrap_periodic(cfg)
+
+    def chunk(carry, nbrs, params, step0):
+        def block(c, _):
+            carry, nbrs, flags, first_bad, n = c
+            carry = wrap(carry)
+            nbrs = search.update(carry.state.x, nbrs)
+            ov = jnp.where(nbrs.did_buffer_overflow, OVERFLOW, 0).astype(jnp.uint8)
+            ref = nbrs.reference_position
+
+            def one(cc, _):
+                carry, flags, first_bad, n = cc
+                carry = step(carry, nbrs.idx, params)
+                moved = jnp.sum(disp(search.shift(carry.state.x), ref) ** 2, axis=-1)
+                f = _state_flags(carry.state, cfg)
+                f = f | jnp.where(jnp.any(moved > half_skin2), SKIN, 0).astype(jnp.uint8)
+                n = n + 1
+                first_bad = jnp.where((f != 0) & (first_bad < 0), n, first_bad)
+                return (carry, flags | f, first_bad, n), None
+
+            (carry, flags, first_bad, n), _ = lax.scan(
+                one, (carry, flags | ov, first_bad, n), None, length=k)
+            first_bad = jnp.where((ov != 0) & (first_bad < 0), n - k, first_bad)
+            return (carry, nbrs, flags, first_bad, n), None
+
+        blk = jax.checkpoint(block) if checkpoint == "block" else block
+        init = (carry, nbrs, jnp.zeros((), jnp.uint8), jnp.asarray(-1, jnp.int32),
+                jnp.asarray(step0, jnp.int32))
+        (carry, nbrs, flags, first_bad, _), _ = lax.scan(blk, init, None, length=n_blocks)
+        return carry, nbrs, flags, first_bad
+
+    return chunk
+
+
+def make_rollout(cfg: Config, search, n_steps: int, *, checkpoint: str = "block"):
+    """rollout(state, params, nbrs) -> (final Carry, flags): a pure, differentiable run.
+
+    ``n_steps`` must be a multiple of ``cfg.rebuild_every``.  The neighbour list's
+    capacity is fixed by ``nbrs`` (allocate it with :meth:`NeighbourSearch.allocate`);
+    check ``flags`` (0 = clean) before trusting the result.
+    """
+    if n_steps % cfg.rebuild_every:
+        raise ValueError(f"n_steps={n_steps} is not a multiple of rebuild_every="
+                         f"{cfg.rebuild_every}")
+    init, _, _ = make_step(cfg)
+    chunk = make_chunk(cfg, search, n_steps // cfg.rebuild_every, checkpoint=checkpoint)
+
+    def rollout(state, params, nbrs):
+        nbrs = search.update(state.x, nbrs)
+        carry = init(state, params, nbrs.idx)
+        carry, nbrs, flags, _ = chunk(carry, nbrs, params, 0)
+        return carry, flags
+
+    return rollout
+
+
+def plan_steps(t_frame: float, dt_max: float, k: int) -> tuple[int, int, float]:
+    """Steps per frame (a multiple of k), the block length and dt <= dt_max."""
+    n = max(1, math.ceil(t_frame / dt_max * (1 - 1e-12)))
+    if n < k:
+        k = n
+    n = math.ceil(n / k) * k
+    return n, k, t_frame / n
+
+
+@dataclasses.dataclass
+class RunStats:
+    compile_s: float = 0.0
+    run_s: float = 0.0
+    steps: int = 0
+    reallocations: int = 0
+    capacity: int = 0
+
+
+class Simulation:
+    """Drive a run frame by frame: compile once, guard, write, report.
+
+    ``writer(state, aux, time, step)`` is called for the initial state and after each
+    frame; ``progress(step, time, steps_per_s, eta_s)`` after each frame.
+    """
+
+    def __init__(self, cfg: Config, state: State, params: Params, *, t_frame: float,
+                 n_frames: int, steps_per_frame: int, log: Callable = None,
+                 step0: int = 0, t0: float = 0.0):
+        self.cfg, self.params = cfg, params
+        self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
+        self.log = log or (lambda msg: print(msg, file=sys.stderr))
+        self._cap_mult = 1.25
+        self.search = neighbours.make(cfg)
+        self.stats = RunStats()
+        self.step0, self.t0 = step0, t0
+        self._init_fn, _, self._rhs = make_step(cfg)
+        n = state.n
+        nb = self.search.allocate(state.x)
+        cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
+                                          cfg.neighbour_format == "dense")
+        self.nbrs = neighbours.with_capacity(nb, cap, n)
+        self.stats.capacity = cap
+        self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
+        self._compile()
+        self._diag = jax.jit(lambda s, p, idx: self._rhs(s, p, idx)[1])
+
+    def _compile(self):
+        t = _time.perf_counter()
+        chunk = make_chunk(self.cfg, self.search, self.spf // self.cfg.rebuild_every)
+        self._chunk = jax.jit(chunk).lower(self.carry, self.nbrs, self.params, 0).compile()
+        self.stats.compile_s += _time.perf_counter() - t
+
+    def aux(self, state):
+        """Density (re-summed at the current positions), pressure, h for output."""
+        nbrs = self.search.update(state.x, self.nbrs)
+        return self._diag(state, self.params, nbrs.idx)
+
+    def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
+            write_initial: bool = True):
+        dt = float(self.params.dt)
+        step = self.step0
+        if writer and write_initial:
+            writer(self.carry.state, self.aux(self.carry.state), self.t0, step)
+        t_start = _time.perf_counter()
+        frame = 0
+        while frame < self.n_frames:
+            carry, nbrs, flags, first_bad = self._chunk(self.carry, self.nbrs, self.params,
+                                                        step)
+            flags = int(flags)
+            if flags & OVERFLOW:
+                self._grow(self.carry.state)
+                continue
+            if flags & SKIN:
+                k = self.cfg.rebuild_every
+                if k == 1:
+                    raise SimulationError("particles move more than half the skin in one "
+                                          "step: raise the skin or lower dt", step=step)
+                new_k = max(1, k // 2)
+                while self.spf % new_k:
+                    new_k -= 1
+                self.log(f"jaxsph: a particle moved more than skin/2 within a block of {k} "
+                         f"steps; rebuilding the neighbour list every {new_k} steps")
+                self.cfg = self.cfg.replace(rebuild_every=new_k)
+                self.search = neighbours.make(self.cfg, warn=False,
+                                              capacity_multiplier=self._cap_mult)
+                self._compile()
+                continue
+            if flags:
+                self._fail(carry.state, flags, int(first_bad), dt)
+            self.carry, self.nbrs = carry, nbrs
+            step += self.spf
+            frame += 1
+            self.stats.steps += self.spf
+            t = self.t0 + (step - self.step0) * dt
+            if writer:
+                writer(self.carry.state, self.aux(self.carry.state), t, step)
+            if progress:
+                el = _time.perf_counter() - t_start
+                rate = self.stats.steps / el if el > 0 else float("nan")
+                eta = (self.n_frames - frame) * self.spf / rate if rate > 0 else float("nan")
+                progress(step, t, rate, eta)
+        self.stats.run_s = _time.perf_counter() - t_start
+        return self.carry.state
+
+    def _grow(self, state):
+        n = state.n
+        self.stats.reallocations += 1
+        if self.stats.reallocations > 8:
+            raise SimulationError("the neighbour list keeps overflowing after 8 "
+                                  "re-allocations: particles are clumping")
+        self._cap_mult *= 1.5  # also gives the cell list more room per cell
+        self.search = neighbours.make(self.cfg, warn=False,
+                                      capacity_multiplier=self._cap_mult)
+        nb = self.search.allocate(state.x)
+        occ = neighbours.occupancy(nb, n)
+        cap = neighbours.rounded_capacity(occ, n, self.cfg.neighbour_format == "dense", 1.5)
+        self.log(f"jaxsph: neighbour list overflowed (capacity {self.stats.capacity}, "
+                 f"now {occ} in use); re-running the chunk with capacity {cap}")
+        self.nbrs = neighbours.with_capacity(nb, cap, n)
+        self.stats.capacity = cap
+        self._compile()
+
+    def _fail(self, state, flags, first_bad, dt):
+        bad = np.zeros(state.n, bool)
+        for a in (state.x, state.v):
+            bad |= ~np.all(np.isfinite(np.asarray(a)), axis=1)
+        bad |= ~np.isfinite(np.asarray(state.rho)) | (np.asarray(state.rho) <= 0)
+        if state.u is not None:
+            bad |= ~np.isfinite(np.asarray(state.u))
+        if state.h is not None:
+            bad |= np.asarray(state.h) > self.cfg.h_max
+        idx = np.flatnonzero(bad)[:10]
+        pos = np.asarray(state.x)[idx]
+        t = self.t0 + (first_bad - self.step0) * dt
+        plist = "; ".join(f"#{i} at {np.array2string(p, precision=4)}" for i, p in zip(idx, pos))
+        raise SimulationError(
+            f"run stopped at step {first_bad} (t = {t:.6g}): {describe_flags(flags)}; "
+            f"{int(bad.sum())} particle(s): {plist}. The last good frame is in the output.",
+            step=first_bad, time=t, quantity=describe_flags(flags), particles=tuple(idx))

@@ -1,0 +1,170 @@
+"""The three kinds of data: particle state, parameters, static configuration.
+
+* :class:`State` -- an immutable pytree of per-particle arrays, carried by ``lax.scan``.
+* :class:`Params` -- a pytree of scalars (and the gravity vector): traced, so
+  ``jax.grad`` and ``jax.vmap`` see them without recompiling.
+* :class:`Config` -- hashable, frozen, fixed at trace time; a change recompiles.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields, replace
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["State", "Params", "Config", "FLUID", "WALL", "replace"]
+
+#: ``State.kind`` codes.  0 is fluid; wall particles (next issue) are fixed in space.
+FLUID = 0
+WALL = 1
+
+
+def _pytree(cls):
+    names = [f.name for f in fields(cls)]
+    return jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
+
+
+@_pytree
+@dataclass(frozen=True)
+class State:
+    """Particle state.
+
+    Attributes:
+      x: positions, shape (N, d).
+      v: velocities, shape (N, d).
+      rho: density, shape (N,).
+      m: mass, shape (N,).
+      kind: particle kind, shape (N,) int32 (0 = fluid).
+      u: specific internal energy, shape (N,), or ``None`` without an energy equation.
+      h: per-particle smoothing length, shape (N,), or ``None`` when h is constant.
+    """
+
+    x: jax.Array
+    v: jax.Array
+    rho: jax.Array
+    m: jax.Array
+    kind: jax.Array
+    u: Optional[jax.Array] = None
+    h: Optional[jax.Array] = None
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def dim(self) -> int:
+        return self.x.shape[1]
+
+
+@_pytree
+@dataclass(frozen=True)
+class Params:
+    """Differentiable model constants (all traced leaves).
+
+    Attributes:
+      h_factor: ``a`` in h = a dx (constant h) or h_i = a (m_i/rho_i)^(1/d) (variable h).
+      alpha, beta: Monaghan artificial-viscosity constants.
+      phi_factor: phi = phi_factor * h_ij in mu_ij (0.1 in the notes).
+      c0: reference sound speed [m/s].
+      rho0: reference density [kg/m^d].
+      gamma: polytropic exponent (Tait or gamma-law EOS).
+      mu: dynamic viscosity [Pa s] for the physical viscosity term.
+      gravity: body-force acceleration, shape (d,).
+      gas_rt_m: R_u T / M of the relative ideal-gas EOS [m^2/s^2].
+      dt: time step [s].
+    """
+
+    h_factor: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    phi_factor: jax.Array
+    c0: jax.Array
+    rho0: jax.Array
+    gamma: jax.Array
+    mu: jax.Array
+    gravity: jax.Array
+    gas_rt_m: jax.Array
+    dt: jax.Array
+
+    @classmethod
+    def create(cls, dim: int, dtype=jnp.float32, **values) -> "Params":
+        defaults = dict(h_factor=1.3, alpha=1.0, beta=1.0, phi_factor=0.1, c0=1.0, rho0=1.0,
+                        gamma=7.0, mu=0.0, gravity=[0.0] * dim, gas_rt_m=1.0, dt=1e-4)
+        unknown = set(values) - set(defaults)
+        if unknown:
+            raise TypeError(f"unknown parameters {sorted(unknown)}; known: {sorted(defaults)}")
+        defaults.update(values)
+        return cls(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
+
+
+@dataclass(frozen=True)
+class Config:
+    """Static configuration: every choice fixed at trace time.
+
+    Attributes:
+      dim: spatial dimension (1, 2 or 3).
+      kernel: a name in :data:`jaxsph.kernels.KERNELS`.
+      effects: the terms compiled into the right-hand side, in order (see
+        :data:`jaxsph.rhs.TERMS`); nothing else is compiled.
+      density: 'summation', 'normalised_summation' or 'continuity'.
+      pressure_gradient: 'over_rho_squared' (p_i/rho_i^2 + p_j/rho_j^2) or
+        'over_rho_product' ((p_i + p_j)/(rho_i rho_j)).
+      eos: a name in :data:`jaxsph.eos.EOS`.
+      smoothing: 'constant' or 'variable'.
+      symmetrisation: 'mean', 'harmonic', 'min', 'max' or 'kernel_average'.
+      grad_h: grad-h correction terms (variable h only).
+      energy_form: 'asymmetric' (Monaghan 1992) or 'symmetric'.
+      integrator: a name in :data:`jaxsph.integrators.INTEGRATORS`.
+      lo, hi: domain bounds per axis.
+      periodic: per axis.
+      dx: the reference particle spacing (h = h_factor * dx for constant h).
+      h_max: the largest smoothing length the neighbour cut-off allows.
+      skin: neighbour-list skin (cut-off = kappa * h_max + skin).
+      rebuild_every: Euler steps per neighbour-list block.
+      neighbour_format: 'sparse' (jax-md Sparse, pairs (i, j) and segment sums) or
+        'dense' (jax-md Dense, rows of neighbours and row sums).
+      layout: 'soa' (gather coordinates per component) or 'aos' (rows of (N, d)).
+      dtype: 'float32' or 'float64'.
+      newton_iterations: Newton steps for h_i <-> rho_i with grad-h terms.
+    """
+
+    dim: int
+    lo: tuple
+    hi: tuple
+    periodic: tuple
+    dx: float
+    h_max: float
+    kernel: str = "cubic_spline"
+    effects: tuple = ("pressure",)
+    density: str = "summation"
+    pressure_gradient: str = "over_rho_squared"
+    eos: str = "tait"
+    smoothing: str = "constant"
+    symmetrisation: str = "mean"
+    grad_h: bool = False
+    energy_form: str = "asymmetric"
+    integrator: str = "euler"
+    skin: float = 0.0
+    rebuild_every: int = 10
+    neighbour_format: str = "sparse"
+    layout: str = "soa"
+    dtype: str = "float32"
+    newton_iterations: int = 2
+    has_walls: bool = False
+
+    @property
+    def box(self) -> tuple:
+        return tuple(h - l for l, h in zip(self.lo, self.hi))
+
+    @property
+    def float_dtype(self):
+        return jnp.float64 if self.dtype == "float64" else jnp.float32
+
+    @property
+    def energy_equation(self) -> bool:
+        return "energy" in self.effects
+
+    def replace(self, **kw) -> "Config":
+        return dataclasses.replace(self, **kw)

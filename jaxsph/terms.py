@@ -1,0 +1,86 @@
+"""What a right-hand-side term receives and returns.
+
+A term is a pure function ``term(ctx) -> Contribution``.  ``ctx`` (:class:`Context`)
+holds the pair geometry, the kernel values W_ij and F_ij (grad_i W_ij = F_ij x_ij),
+per-particle fields (m, rho, p, c, u, h, Omega, v) and parameters.  A term returns its
+share of the rates, per pair (summed onto i once for all terms) or per particle:
+
+* ``x``:  coefficient of x_ij in dv_i/dt   (pressure, artificial viscosity, walls)
+* ``v``:  coefficient of v_ij in dv_i/dt   (physical viscosity)
+* ``rho``: per-pair share of d rho_i/dt    (continuity)
+* ``u``:  per-pair share of du_i/dt        (energy)
+* ``accel``: per-particle acceleration, shape (N, d)  (body forces)
+
+Fields a term does not touch stay ``None``, so nothing is computed for them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any, Optional
+
+import jax
+
+__all__ = ["Context", "Contribution"]
+
+
+@dataclass(frozen=True)
+class Contribution:
+    x: Optional[jax.Array] = None
+    v: Optional[jax.Array] = None
+    rho: Optional[jax.Array] = None
+    u: Optional[jax.Array] = None
+    accel: Optional[jax.Array] = None
+
+
+class Context:
+    """Everything a term may read; pair gathers are made once and cached."""
+
+    def __init__(self, *, pairs, cfg, params, state, rho, p, c, h, W, F,
+                 F_i=None, F_j=None, omega=None):
+        self.pairs, self.cfg, self.params, self.state = pairs, cfg, params, state
+        self.m, self.rho, self.p, self.c, self.h = state.m, rho, p, c, h
+        self.u = state.u
+        self.W, self.F, self.F_i, self.F_j, self.omega = W, F, F_i, F_j, omega
+        self.v = tuple(state.v[:, k] for k in range(cfg.dim))
+        self._cache: dict[tuple, Any] = {}
+        self.shared: dict[str, Any] = {}
+
+    def i(self, name: str):
+        """Per-particle field ``name`` gathered at i."""
+        key = ("i", name)
+        if key not in self._cache:
+            self._cache[key] = self.pairs.at_i(getattr(self, name))
+        return self._cache[key]
+
+    def j(self, name: str):
+        """Per-particle field ``name`` gathered at j."""
+        key = ("j", name)
+        if key not in self._cache:
+            self._cache[key] = self.pairs.at_j(getattr(self, name))
+        return self._cache[key]
+
+    @cached_property
+    def dv(self):
+        """v_ij = v_i - v_j per component."""
+        return tuple(self.pairs.at_i(a) - self.pairs.at_j(a) for a in self.v)
+
+    @cached_property
+    def vr(self):
+        """v_ij . x_ij."""
+        return sum(a * b for a, b in zip(self.dv, self.pairs.dx))
+
+    @cached_property
+    def h_i(self):
+        return self.pairs.at_i(self.h) if self.cfg.smoothing == "variable" else self.h
+
+    @cached_property
+    def h_j(self):
+        return self.pairs.at_j(self.h) if self.cfg.smoothing == "variable" else self.h
+
+    @cached_property
+    def h_mean(self):
+        """h_ij = (h_i + h_j)/2 (the mean h of Pi_ij)."""
+        if self.cfg.smoothing == "constant":
+            return self.h
+        return 0.5 * (self.h_i + self.h_j)

@@ -1,0 +1,46 @@
+"""Time-step criteria (Sobieski 2024, 'Dyskretyzacja czasu').
+
+Symbols: ``h_i`` smoothing length, ``f_i`` = |dv_i/dt| acceleration per unit mass,
+``c_i`` sound speed, ``mu_ij`` the artificial-viscosity mu, ``alpha, beta`` its
+constants, ``mu`` dynamic viscosity, ``rho`` density.
+
+* Monaghan (Monaghan 1989; Monaghan & Kos 1999):
+      dt_f  = min_i sqrt(h_i / f_i)                        (body and pressure forces)
+      dt_cv = min_i h_i / (c_i + 0.6 (alpha c_i + beta max_j mu_ij))
+      dt    = min(0.4 dt_f, 0.25 dt_cv)
+* Morris, Fox & Zhu 1997 (viscous diffusion): dt = 0.125 rho h^2 / mu.
+
+``limits`` evaluates them for a state; the run uses the smallest, times ``cfl_factor``.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["limits", "CRITERIA"]
+
+CRITERIA = ("force", "cfl_viscous", "morris")
+
+
+def limits(state, params, rates, aux, cfg) -> dict:
+    """{'force': 0.4 dt_f, 'cfl_viscous': 0.25 dt_cv, 'morris': 0.125 rho h^2/mu} (floats;
+    inf where a criterion does not apply).  Only fluid particles count."""
+    fluid = np.asarray(state.kind) == 0
+    h = np.asarray(aux.h)[fluid]
+    a = np.linalg.norm(np.asarray(rates.dv), axis=1)[fluid]
+    c = np.asarray(aux.c)[fluid]
+    alpha = float(params.alpha) if "artificial_viscosity" in cfg.effects else 0.0
+    beta = float(params.beta) if "artificial_viscosity" in cfg.effects else 0.0
+    mu_max = float(aux.mu_max)
+    out = {}
+    with np.errstate(divide="ignore"):
+        f_lim = np.sqrt(h / a) if a.size else np.array([np.inf])
+    out["force"] = 0.4 * float(np.min(f_lim)) if np.any(a > 0) else float("inf")
+    cv = h / (c + 0.6 * (alpha * c + beta * mu_max))
+    out["cfl_viscous"] = 0.25 * float(np.min(cv)) if cv.size and np.all(c + mu_max > 0) else float("inf")
+    if "physical_viscosity" in cfg.effects and float(params.mu) > 0:
+        rho = np.asarray(aux.rho)[fluid]
+        out["morris"] = 0.125 * float(np.min(rho * h**2)) / float(params.mu)
+    else:
+        out["morris"] = float("inf")
+    return out
