@@ -62,7 +62,7 @@ def solve_h_and_density(pairs, kern, m, h0, params, cfg):
         rho_h = m * (a / h) ** d
         fval = rho_s - rho_h
         dfdh = drho_dh + d * rho_h / h
-        h = jnp.clip(h - fval / dfdh, 0.7 * h, 1.3 * h)
+        h = jnp.minimum(jnp.clip(h - fval / dfdh, 0.7 * h, 1.3 * h), cfg.h_max)
     rho, drho_dh, w, f = sums(h)
     omega = 1.0 + h / (d * rho) * drho_dh
     return h, rho, omega, w, f

@@ -16,6 +16,7 @@ periodic axes alone, so pairs stay exact.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from dataclasses import dataclass
@@ -69,13 +70,24 @@ class NeighbourSearch:
         return x - jnp.asarray(self.origin, x.dtype)
 
     def allocate(self, x, capacity: int | None = None):
-        nbrs = self.fns.allocate(self.shift(x))
+        with quiet():
+            nbrs = self.fns.allocate(self.shift(x))
         if capacity is not None:
             nbrs = with_capacity(nbrs, capacity, x.shape[0])
         return nbrs
 
     def update(self, x, nbrs):
         return self.fns.update(self.shift(x), nbrs)
+
+
+@contextlib.contextmanager
+def quiet():
+    """Silence jax-md's int64->int32 scatter FutureWarning under float64 (harmless:
+    neighbour indices are below 2^31)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="scatter inputs have incompatible types",
+                                category=FutureWarning)
+        yield
 
 
 def _fmt(cfg):

@@ -84,8 +84,11 @@ def _density_and_kernel(pairs, state, params, cfg, kern):
         rs = jnp.where(pairs.r > 0, pairs.r, 1.0)
         f_j = jnp.where(pairs.r > 0, kern.dw_dr(rs, hj, cfg.dim) / rs, 0.0)
         return rho, h, 0.5 * (w_i + w_j), 0.5 * (f_i + f_j), f_i, f_j, omega
-    # h from the density at hand (lagged by one step for summation density)
+    # h from the density at hand (lagged by one step for summation density), capped at
+    # the h_max the neighbour cut-off was built for (a fluid particle at the cap is flagged)
     h = particle_h(m, state.rho, params, cfg)
+    if cfg.smoothing == "variable":
+        h = jnp.minimum(h, cfg.h_max)
     hi = pairs.at_i(h) if cfg.smoothing == "variable" else h
     hj = pairs.at_j(h) if cfg.smoothing == "variable" else h
     w, f = pair_kernel(kern, pairs.r, hi, hj, cfg)

@@ -61,7 +61,7 @@ def _state_flags(state: State, cfg: Config):
         bad = bad | ~jnp.all(jnp.isfinite(state.u))
     flags = jnp.where(bad, NONFINITE, 0).astype(jnp.uint8)
     if state.h is not None:
-        over = jnp.any(state.h > cfg.h_max * (1.0 + 1e-6))
+        over = jnp.any((state.kind == 0) & (state.h >= cfg.h_max * (1.0 - 1e-6)))
         flags = flags | jnp.where(over, H_RANGE, 0).astype(jnp.uint8)
     return flags
 
@@ -207,20 +207,24 @@ class Simulation:
                                           cfg.neighbour_format == "dense")
         self.nbrs = neighbours.with_capacity(nb, cap, n)
         self.stats.capacity = cap
-        self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
+        with neighbours.quiet():
+            self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
         self._compile()
         self._diag = jax.jit(lambda s, p, idx: self._rhs(s, p, idx)[1])
 
     def _compile(self):
         t = _time.perf_counter()
         chunk = make_chunk(self.cfg, self.search, self.spf // self.cfg.rebuild_every)
-        self._chunk = jax.jit(chunk).lower(self.carry, self.nbrs, self.params, 0).compile()
+        with neighbours.quiet():
+            self._chunk = jax.jit(chunk).lower(self.carry, self.nbrs, self.params,
+                                               0).compile()
         self.stats.compile_s += _time.perf_counter() - t
 
     def aux(self, state):
         """Density (re-summed at the current positions), pressure, h for output."""
-        nbrs = self.search.update(state.x, self.nbrs)
-        return self._diag(state, self.params, nbrs.idx)
+        with neighbours.quiet():
+            nbrs = self.search.update(state.x, self.nbrs)
+            return self._diag(state, self.params, nbrs.idx)
 
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
@@ -295,7 +299,8 @@ class Simulation:
         if state.u is not None:
             bad |= ~np.isfinite(np.asarray(state.u))
         if state.h is not None:
-            bad |= np.asarray(state.h) > self.cfg.h_max
+            bad |= (np.asarray(state.kind) == 0) & (
+                np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))
         idx = np.flatnonzero(bad)[:10]
         pos = np.asarray(state.x)[idx]
         t = self.t0 + (first_bad - self.step0) * dt

@@ -1,0 +1,48 @@
+"""Initial-field expressions in scene files, evaluated safely with NumPy.
+
+A field may be a number or a string such as ``"-cos(2*pi*x)*sin(2*pi*y)"``: an
+arithmetic expression in the coordinates ``x, y, z`` with the functions below.  The
+expression is parsed with :mod:`ast` and only numbers, those names, arithmetic and
+comparison operators and calls of the listed functions are accepted.
+"""
+from __future__ import annotations
+
+import ast
+
+import numpy as np
+
+__all__ = ["evaluate", "ExpressionError", "FUNCTIONS"]
+
+FUNCTIONS = {name: getattr(np, name) for name in (
+    "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "sinh", "cosh", "arctan",
+    "arctan2", "minimum", "maximum", "where", "sign", "floor")}
+CONSTANTS = {"pi": np.pi, "e": np.e}
+_NODES = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load,
+          ast.Constant, ast.Compare, ast.operator, ast.unaryop, ast.cmpop, ast.IfExp,
+          ast.BoolOp, ast.boolop)
+
+
+class ExpressionError(ValueError):
+    pass
+
+
+def evaluate(text: str, coords: dict) -> np.ndarray:
+    """Evaluate ``text`` with the coordinate arrays ``coords`` ({'x': ..., 'y': ...})."""
+    try:
+        tree = ast.parse(text, mode="eval")
+    except SyntaxError as e:
+        raise ExpressionError(f"cannot parse expression {text!r}: {e.msg}") from None
+    names = {**FUNCTIONS, **CONSTANTS, **coords}
+    for node in ast.walk(tree):
+        if not isinstance(node, _NODES):
+            raise ExpressionError(f"{type(node).__name__} is not allowed in {text!r}")
+        if isinstance(node, ast.Name) and node.id not in names:
+            raise ExpressionError(f"unknown name {node.id!r} in {text!r}; allowed: "
+                                  f"{', '.join(sorted(names))}")
+        if isinstance(node, ast.Call) and not (isinstance(node.func, ast.Name)
+                                               and node.func.id in FUNCTIONS):
+            raise ExpressionError(f"only the functions {', '.join(FUNCTIONS)} may be "
+                                  f"called in {text!r}")
+    n = len(next(iter(coords.values())))
+    val = eval(compile(tree, "<scene>", "eval"), {"__builtins__": {}}, names)  # noqa: S307
+    return np.broadcast_to(np.asarray(val, dtype=np.float64), (n,)).copy()

@@ -1,0 +1,679 @@
+"""Scene files (TOML): domain, particle blocks, SPH choices, effects, time, output.
+
+``load(path, overrides)`` reads and validates a scene and returns a :class:`Scene` with
+the static :class:`~jaxsph.state.Config`, the initial :class:`~jaxsph.state.State`,
+the :class:`~jaxsph.state.Params` and the run plan (dt and each criterion's limit,
+frames).  Every mistake is a :class:`SceneError` that names the file, the key and the
+allowed values.  The format is documented in the README; the sections are
+
+``[scene]`` name, dim, dtype; ``[domain]`` lo, hi, periodic; ``[sph]`` kernel,
+smoothing, h_factor, symmetrisation, grad_h, density, pressure_gradient, integrator,
+skin, rebuild_every, neighbour_format; ``[eos]`` type and constants; ``[effects]``
+gravity, artificial_viscosity, physical_viscosity, energy; ``[[block]]`` particle
+blocks; ``[time]`` t_end, dt, cfl, output_every, allow_dt_above_limit; ``[output]`` file.
+"""
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import _toml
+from .eos import EOS, sound_speed_rule
+from .expr import ExpressionError, evaluate
+from .kernels import KERNELS
+from .smoothing import SYMMETRISATIONS
+
+__all__ = ["SceneError", "Scene", "load", "loads", "parse_override"]
+
+REQUIRED = object()
+
+
+class SceneError(ValueError):
+    """A scene that cannot run: the message names file, key and what is allowed."""
+
+    def __init__(self, message: str, *, file: str | None = None, key: str | None = None):
+        self.file, self.key, self.detail = file, key, message
+        where = ": ".join(p for p in (file, key) if p)
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+def _suggest(name, choices) -> str:
+    close = difflib.get_close_matches(str(name), list(choices), n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"{hint}; allowed: {', '.join(map(str, choices))}"
+
+
+INTEGRATOR_NAMES = ("euler", "leapfrog", "predictor_corrector")
+DENSITY_NAMES = ("summation", "normalised_summation", "continuity")
+PRESSURE_NAMES = ("over_rho_squared", "over_rho_product")
+EFFECT_NAMES = ("gravity", "artificial_viscosity", "physical_viscosity", "energy")
+KIND_NAMES = {"fluid": 0, "wall": 1}
+SECTIONS = ("scene", "domain", "sph", "eos", "effects", "block", "time", "output")
+
+
+class _Table:
+    """Typed access to one TOML table, remembering what was read (unknown keys fail)."""
+
+    def __init__(self, data, name, file):
+        if not isinstance(data, dict):
+            raise SceneError(f"must be a table, got {type(data).__name__}", file=file, key=name)
+        self.data, self.name, self.file, self.seen = data, name, file, set()
+
+    def key(self, k):
+        return f"{self.name}.{k}" if self.name else k
+
+    def err(self, k, msg):
+        return SceneError(msg, file=self.file, key=self.key(k))
+
+    def get(self, k, kind, default=REQUIRED, *, choices=None, positive=False,
+            nonneg=False, length=None):
+        self.seen.add(k)
+        if k not in self.data:
+            if default is REQUIRED:
+                raise self.err(k, "missing required key")
+            return copy.deepcopy(default)
+        v = self.data[k]
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        if float in kinds and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        if isinstance(v, bool) and bool not in kinds:
+            raise self.err(k, f"expected {_names(kinds)}, got a boolean")
+        if not isinstance(v, kinds):
+            raise self.err(k, f"expected {_names(kinds)}, got {type(v).__name__} {v!r}")
+        if choices is not None and v not in choices:
+            raise self.err(k, f"unknown value {v!r}{_suggest(v, choices)}")
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            if positive and not v > 0:
+                raise self.err(k, f"must be positive, got {v}")
+            if nonneg and v < 0:
+                raise self.err(k, f"must be >= 0, got {v}")
+            if not math.isfinite(v):
+                raise self.err(k, f"must be finite, got {v}")
+        if isinstance(v, list):
+            if length is not None and len(v) != length:
+                raise self.err(k, f"expected {length} values (one per axis), got {len(v)}")
+        return v
+
+    def vector(self, k, dim, default=REQUIRED, *, kind=float):
+        v = self.get(k, list, default, length=dim)
+        out = []
+        for i, x in enumerate(v):
+            if kind is float and isinstance(x, int) and not isinstance(x, bool):
+                x = float(x)
+            if not isinstance(x, kind) or isinstance(x, bool) and kind is not bool:
+                raise self.err(k, f"entry {i} must be {_names((kind,))}, got {x!r}")
+            out.append(x)
+        return out
+
+    def finish(self):
+        unknown = [k for k in self.data if k not in self.seen]
+        if unknown:
+            k = unknown[0]
+            raise self.err(k, f"unknown key{_suggest(k, sorted(self.seen))}")
+
+
+def _names(kinds):
+    n = {float: "a number", int: "an integer", str: "a string", bool: "true or false",
+         list: "a list", dict: "a table"}
+    return " or ".join(n.get(k, k.__name__) for k in kinds)
+
+
+@dataclass
+class Block:
+    name: str
+    kind: int
+    x: np.ndarray
+    dx: float
+    rho: np.ndarray
+    v: np.ndarray
+    p: np.ndarray | None
+    u: np.ndarray | None
+
+
+@dataclass
+class Scene:
+    """A validated scene, ready to run."""
+
+    path: str
+    raw: dict
+    cfg: Any
+    state: Any
+    params: Any
+    t_end: float
+    t_frame: float
+    n_frames: int
+    steps_per_frame: int
+    dt: float
+    limits: dict
+    allow_dt_above_limit: bool
+    output: str | None
+    blocks: list = field(default_factory=list)
+    name: str = ""
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.state.n)
+
+    def resolved(self) -> dict:
+        """The scene as run: every default filled in, dt and the limits included."""
+        out = copy.deepcopy(self.raw)
+        c = self.cfg
+        out.setdefault("sph", {}).update(
+            kernel=c.kernel, smoothing=c.smoothing, h_factor=float(self.params.h_factor),
+            symmetrisation=c.symmetrisation, grad_h=c.grad_h, density=c.density,
+            pressure_gradient=c.pressure_gradient, integrator=c.integrator,
+            skin=c.skin / max(c.h_max, 1e-300), rebuild_every=c.rebuild_every,
+            neighbour_format=c.neighbour_format, dx=c.dx)
+        out.setdefault("eos", {}).update(c0=float(self.params.c0))
+        out.setdefault("time", {}).update(dt=self.dt, steps_per_frame=self.steps_per_frame,
+                                          n_frames=self.n_frames)
+        out["resolved"] = {"particles": self.n_particles, "h_max": c.h_max,
+                           "terms": list(c.effects),
+                           "limits": {k: v for k, v in self.limits.items()
+                                      if math.isfinite(v)}}
+        return out
+
+    def toml(self) -> str:
+        return _toml.dumps(self.resolved())
+
+
+def parse_override(text: str):
+    """'section.key=value' -> (['section', 'key'], value) with value parsed as TOML."""
+    if "=" not in text:
+        raise SceneError(f"--set expects section.key=value, got {text!r}")
+    k, v = text.split("=", 1)
+    keys = [p.strip() for p in k.strip().split(".") if p.strip()]
+    if not keys:
+        raise SceneError(f"--set expects section.key=value, got {text!r}")
+    try:
+        val = tomllib.loads(f"v = {v.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        val = v.strip()  # a bare word: a string
+    return keys, val
+
+
+def _apply_override(raw, keys, val, file):
+    d = raw
+    for k in keys[:-1]:
+        if isinstance(d, list):
+            try:
+                d = d[int(k)]
+            except (ValueError, IndexError):
+                raise SceneError(f"no block {k!r}", file=file, key=".".join(keys)) from None
+            continue
+        d = d.setdefault(k, {})
+    if isinstance(d, list):
+        raise SceneError("cannot set a whole block", file=file, key=".".join(keys))
+    d[keys[-1]] = val
+
+
+def load(path, overrides=(), *, t_end: float | None = None) -> Scene:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise SceneError("no such scene file", file=str(path)) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(f"cannot read scene file: {e}", file=str(path)) from None
+    return loads(text, file=str(path), overrides=overrides, t_end=t_end, base=p.parent)
+
+
+def loads(text: str, *, file: str = "<scene>", overrides=(), t_end=None, base=None) -> Scene:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"not valid TOML: {e}", file=file) from None
+    for ov in overrides:
+        keys, val = parse_override(ov) if isinstance(ov, str) else ov
+        _apply_override(raw, keys, val, file)
+    if t_end is not None:
+        raw.setdefault("time", {})["t_end"] = float(t_end)
+    return _build(raw, file)
+
+
+# --------------------------------------------------------------------------------------
+def _build(raw: dict, file: str) -> Scene:
+    for k in raw:
+        if k not in SECTIONS:
+            raise SceneError(f"unknown section{_suggest(k, SECTIONS)}", file=file, key=k)
+    sc = _Table(raw.get("scene", {}), "scene", file)
+    name = sc.get("name", str, Path(file).stem)
+    sc.get("description", str, "")
+    dim = sc.get("dim", int, choices=(1, 2, 3))
+    dtype = sc.get("dtype", str, "float32", choices=("float32", "float64"))
+    sc.finish()
+
+    dom = _Table(raw.get("domain", {}), "domain", file)
+    lo = dom.vector("lo", dim)
+    hi = dom.vector("hi", dim)
+    periodic = dom.vector("periodic", dim, [False] * dim, kind=bool)
+    dom.finish()
+    for a in range(dim):
+        if not hi[a] > lo[a]:
+            raise SceneError(f"hi[{a}] = {hi[a]} must exceed lo[{a}] = {lo[a]}",
+                             file=file, key="domain.hi")
+
+    eos_t = _Table(raw.get("eos", {}), "eos", file)
+    eos_name = eos_t.get("type", str, choices=tuple(EOS))
+
+    blocks_raw = raw.get("block")
+    if not blocks_raw:
+        raise SceneError("a scene needs at least one [[block]] of particles", file=file,
+                         key="block")
+    if not isinstance(blocks_raw, list):
+        raise SceneError("write particle blocks as [[block]]", file=file, key="block")
+
+    sph = _Table(raw.get("sph", {}), "sph", file)
+    kernel = sph.get("kernel", str, "cubic_spline", choices=tuple(KERNELS))
+    smoothing = sph.get("smoothing", str, "constant", choices=("constant", "variable"))
+    h_factor = sph.get("h_factor", float, 1.3, positive=True)
+    symm = sph.get("symmetrisation", str, "mean", choices=tuple(SYMMETRISATIONS))
+    grad_h = sph.get("grad_h", bool, False)
+    density = sph.get("density", str, "summation", choices=DENSITY_NAMES)
+    pgrad = sph.get("pressure_gradient", str, "over_rho_squared", choices=PRESSURE_NAMES)
+    integrator = sph.get("integrator", str, "euler", choices=INTEGRATOR_NAMES)
+    skin_h = sph.get("skin", float, 0.3, nonneg=True)
+    rebuild = sph.get("rebuild_every", int, 0, nonneg=True)
+    nformat = sph.get("neighbour_format", str, "sparse", choices=("sparse", "dense"))
+    layout = sph.get("layout", str, "soa", choices=("soa", "aos"))
+    h_max_factor = sph.get("h_max_factor", float, 1.0 if smoothing == "constant" else 1.5,
+                           positive=True)
+    newton = sph.get("newton_iterations", int, 2, nonneg=True)
+    dx_ref = sph.get("dx", float, None, positive=True) if "dx" in sph.data else None
+    if grad_h and (smoothing != "variable" or density == "continuity"):
+        raise SceneError("grad-h terms need smoothing = 'variable' and a summation density",
+                         file=file, key="sph.grad_h")
+
+    eff = _Table(raw.get("effects", {}), "effects", file)
+    for k in eff.data:
+        if k not in EFFECT_NAMES:
+            raise SceneError(f"unknown effect{_suggest(k, EFFECT_NAMES)}", file=file,
+                             key=f"effects.{k}")
+    gravity = eff.vector("gravity", dim, None) if "gravity" in eff.data else None
+    av = _effect_table(eff, "artificial_viscosity", file)
+    pv = _effect_table(eff, "physical_viscosity", file)
+    en = _effect_table(eff, "energy", file)
+    eff.finish()
+
+    # ---- particles
+    blocks = [_block(b, i, dim, lo, hi, periodic, eos_name, file) for i, b in
+              enumerate(blocks_raw)]
+    fluid_blocks = [b for b in blocks if b.kind == 0]
+    if not fluid_blocks:
+        raise SceneError("no fluid block", file=file, key="block")
+    if dx_ref is None:
+        dx_ref = max(b.dx for b in fluid_blocks)  # coarsest spacing: every particle has neighbours
+    x = np.concatenate([b.x for b in blocks])
+    _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file)
+
+    # ---- EOS constants
+    prm = {}
+    needs_u = EOS[eos_name].needs_energy
+    prm["rho0"] = eos_t.get("rho0", float, 1.0 if needs_u else 1000.0, positive=True)
+    prm["gamma"] = eos_t.get("gamma", float, 1.4 if needs_u else 7.0, positive=True)
+    prm["gas_rt_m"] = eos_t.get("gas_rt_m", float, 1.0, positive=True)
+    c0 = eos_t.get("c0", (float, dict), 1.0 if eos_name in ("gamma_law", "ideal_gas") else REQUIRED)
+    if isinstance(c0, dict):
+        c0 = _sound_speed(c0, gravity, blocks, file)
+    elif not c0 > 0:
+        raise SceneError(f"must be positive, got {c0}", file=file, key="eos.c0")
+    prm["c0"] = c0
+    eos_t.finish()
+    if needs_u and en is None:
+        raise SceneError(f"EOS {eos_name!r} needs the internal energy: add "
+                         f"[effects.energy] (form = 'asymmetric' or 'symmetric')",
+                         file=file, key="effects.energy")
+    if en is not None and not needs_u:
+        raise SceneError(f"the energy equation is only used with an EOS that needs internal "
+                         f"energy (gamma_law), not {eos_name!r}", file=file, key="effects.energy")
+    energy_form = "asymmetric"
+    if en is not None:
+        energy_form = en.get("form", str, "asymmetric", choices=("asymmetric", "symmetric"))
+        en.finish()
+    if av is not None:
+        prm["alpha"] = av.get("alpha", float, 1.0, nonneg=True)
+        prm["beta"] = av.get("beta", float, 1.0, nonneg=True)
+        prm["phi_factor"] = av.get("phi_factor", float, 0.1, positive=True)
+        av.finish()
+    if pv is not None:
+        prm["mu"] = pv.get("mu", float, positive=True)
+        pv.finish()
+    if gravity is not None:
+        prm["gravity"] = gravity
+
+    effects = []
+    if density == "continuity":
+        effects.append("continuity")
+    effects.append("pressure")
+    if av is not None:
+        effects.append("artificial_viscosity")
+    if pv is not None:
+        effects.append("physical_viscosity")
+    if gravity is not None:
+        effects.append("gravity")
+    if en is not None:
+        effects.append("energy")
+
+    # ---- time
+    tt = _Table(raw.get("time", {}), "time", file)
+    t_end = tt.get("t_end", float, positive=True)
+    dt_given = tt.get("dt", (float, str), "auto")
+    if isinstance(dt_given, str) and dt_given != "auto":
+        raise SceneError(f"expected a number or 'auto', got {dt_given!r}", file=file,
+                         key="time.dt")
+    if isinstance(dt_given, float) and not dt_given > 0:
+        raise SceneError(f"must be positive, got {dt_given}", file=file, key="time.dt")
+    cfl = tt.get("cfl", float, 1.0, positive=True)
+    out_every = tt.get("output_every", float, t_end / 20.0, positive=True)
+    allow = tt.get("allow_dt_above_limit", bool, False)
+    tt.get("steps_per_frame", int, 0)  # written by resolved(); recomputed here
+    tt.get("n_frames", int, 0)
+    tt.finish()
+    if out_every > t_end * (1 + 1e-12):
+        out_every = t_end
+    n_frames = max(1, int(round(t_end / out_every)))
+    t_frame = t_end / n_frames
+
+    out_t = _Table(raw.get("output", {}), "output", file)
+    output = out_t.get("file", str, None)
+    out_t.finish()
+    if "resolved" in raw:
+        pass  # the resolved block of a written scene is informative only
+
+    h0 = h_factor * dx_ref
+    h_max = h_max_factor * h0
+    if smoothing == "variable":
+        # the largest h the initial state needs, times the allowed growth
+        m_all = np.concatenate([b.rho * b.dx**dim for b in blocks])
+        rho_all = np.concatenate([b.rho for b in blocks])
+        h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
+    from .kernels import get as get_kernel
+    kappa = get_kernel(kernel).kappa
+    for a in range(dim):
+        if periodic[a] and (hi[a] - lo[a]) < 2.0 * (kappa * h_max + skin_h * h_max):
+            raise SceneError(
+                f"periodic axis {a} is {hi[a] - lo[a]:.4g} long, shorter than twice the "
+                f"kernel support plus skin ({2 * (kappa + skin_h) * h_max:.4g})",
+                file=file, key="domain.hi")
+
+    raw_copy = copy.deepcopy(raw)
+    return _prepare(raw_copy, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref,
+                    h_max, kernel, tuple(effects), density, pgrad, eos_name, smoothing,
+                    symm, grad_h, energy_form, integrator, skin_h * h_max, rebuild, nformat,
+                    layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
+                    allow, output)
+
+
+def _effect_table(eff, k, file):
+    if k not in eff.data:
+        return None
+    eff.seen.add(k)
+    v = eff.data[k]
+    if v is True or v == {}:
+        return _Table({}, f"effects.{k}", file)
+    if v is False:
+        return None
+    return _Table(v, f"effects.{k}", file)
+
+
+def _sound_speed(spec, gravity, blocks, file):
+    t = _Table(spec, "eos.c0", file)
+    rule = t.get("rule", str, choices=("velocity", "depth"))
+    factor = t.get("factor", float, 10.0, positive=True)
+    fluid = [b for b in blocks if b.kind == 0]
+    if rule == "depth":
+        if gravity is None:
+            raise SceneError("rule 'depth' needs [effects] gravity", file=file, key="eos.c0")
+        g = float(np.linalg.norm(gravity))
+        ys = np.concatenate([b.x[:, -1] for b in fluid])
+        depth = t.get("depth", float, float(ys.max() - ys.min()), positive=True)
+        t.finish()
+        return sound_speed_rule("depth", g=g, depth=depth, factor=factor)
+    vmax = t.get("v_max", float, float(max(np.abs(b.v).max() for b in fluid)), nonneg=True)
+    t.finish()
+    if not vmax > 0:
+        raise SceneError("rule 'velocity' needs v_max > 0 (the initial velocity is zero)",
+                         file=file, key="eos.c0.v_max")
+    return sound_speed_rule("velocity", v_max=vmax, factor=factor)
+
+
+def _lattice(lo, hi, dx):
+    axes = []
+    for a, b in zip(lo, hi):
+        n = int(round((b - a) / dx))
+        if n < 1 or abs(n * dx - (b - a)) > 1e-6 * max(dx, abs(b - a)):
+            return None
+        axes.append(a + (np.arange(n) + 0.5) * dx)
+    grids = np.meshgrid(*axes, indexing="ij")
+    return np.stack([g.ravel() for g in grids], axis=1)
+
+
+def _field(t, k, coords, n, default, file, *, positive=False, dim=None):
+    if k not in t.data:
+        t.seen.add(k)
+        if default is None:
+            return None
+        return np.broadcast_to(np.asarray(default, float), (n,) if dim is None else (n, dim)).copy()
+    v = t.data[k]
+    t.seen.add(k)
+    def one(item, key):
+        if isinstance(item, bool):
+            raise SceneError(f"expected a number or an expression, got {item!r}", file=file, key=key)
+        if isinstance(item, (int, float)):
+            return np.full(n, float(item))
+        if isinstance(item, str):
+            try:
+                return evaluate(item, coords)
+            except ExpressionError as e:
+                raise SceneError(str(e), file=file, key=key) from None
+        raise SceneError(f"expected a number or an expression, got {item!r}", file=file, key=key)
+    key = t.key(k)
+    if dim is None:
+        out = one(v, key)
+    else:
+        if not isinstance(v, list) or len(v) != dim:
+            raise SceneError(f"expected {dim} values (one per axis)", file=file, key=key)
+        out = np.stack([one(item, key) for item in v], axis=1)
+    if not np.all(np.isfinite(out)):
+        raise SceneError("evaluates to non-finite values", file=file, key=key)
+    if positive and not np.all(out > 0):
+        raise SceneError(f"must be positive (min {out.min():.4g})", file=file, key=key)
+    return out
+
+
+def _block(b, i, dim, lo, hi, periodic, eos_name, file):
+    t = _Table(b, f"block[{i}]", file)
+    name = t.get("name", str, f"block{i}")
+    kind = KIND_NAMES[t.get("kind", str, "fluid", choices=tuple(KIND_NAMES))]
+    shape = t.get("shape", str, "box", choices=("box", "frame"))
+    dx = t.get("dx", float, positive=True)
+    blo = t.vector("lo", dim)
+    bhi = t.vector("hi", dim)
+    for a in range(dim):
+        if not bhi[a] > blo[a]:
+            raise t.err("hi", f"hi[{a}] = {bhi[a]} must exceed lo[{a}] = {blo[a]}")
+    if shape == "box":
+        x = _lattice(blo, bhi, dx)
+        if x is None:
+            raise t.err("dx", f"the box {blo}..{bhi} is not a whole number of spacings dx = {dx}")
+    else:  # frame: `layers` rows of particles outside the box lo..hi on the given sides
+        layers = t.get("layers", int, 3, positive=True)
+        sides = t.get("sides", list, ["left", "right", "bottom"])
+        names = ["left", "right", "bottom", "top", "front", "back"][: 2 * dim]
+        names = {1: ["left", "right"], 2: ["left", "right", "bottom", "top"],
+                 3: ["left", "right", "front", "back", "bottom", "top"]}[dim]
+        for s in sides:
+            if s not in names:
+                raise t.err("sides", f"unknown side {s!r}{_suggest(s, names)}")
+        olo = [a - layers * dx for a in blo]
+        ohi = [a + layers * dx for a in bhi]
+        x = _lattice(olo, ohi, dx)
+        if x is None:
+            raise t.err("dx", f"the frame around {blo}..{bhi} is not a whole number of dx = {dx}")
+        axis_of = {1: {"left": (0, 0), "right": (0, 1)},
+                   2: {"left": (0, 0), "right": (0, 1), "bottom": (1, 0), "top": (1, 1)},
+                   3: {"left": (0, 0), "right": (0, 1), "front": (1, 0), "back": (1, 1),
+                       "bottom": (2, 0), "top": (2, 1)}}[dim]
+        inside = np.all((x > np.array(blo)) & (x < np.array(bhi)), axis=1)
+        keep = np.zeros(len(x), bool)
+        for s in sides:
+            a, hi_side = axis_of[s]
+            keep |= (x[:, a] > bhi[a]) if hi_side else (x[:, a] < blo[a])
+        # a side's rows only span the box's extent on the other axes, plus the corners
+        # shared with another selected side
+        ok = np.ones(len(x), bool)
+        for a in range(dim):
+            below, above = x[:, a] < blo[a], x[:, a] > bhi[a]
+            sel_lo = any(axis_of[s] == (a, 0) for s in sides)
+            sel_hi = any(axis_of[s] == (a, 1) for s in sides)
+            if not sel_lo:
+                ok &= ~below
+            if not sel_hi:
+                ok &= ~above
+        x = x[keep & ok & ~inside]
+    n = len(x)
+    coords = {c: x[:, a] for a, c in enumerate("xyz"[:dim])}
+    rho = _field(t, "density", coords, n, None, file, positive=True)
+    p = _field(t, "pressure", coords, n, None, file)
+    u = _field(t, "energy", coords, n, None, file, positive=False)
+    v = _field(t, "velocity", coords, n, [0.0] * dim, file, dim=dim)
+    hydro = t.get("hydrostatic", dict, None)
+    t.finish()
+    if hydro is not None:
+        ht = _Table(hydro, f"block[{i}].hydrostatic", file)
+        surface = ht.get("surface", float)
+        g = ht.get("g", float, positive=True)
+        rho0 = ht.get("rho0", float, positive=True)
+        c0 = ht.get("c0", float, positive=True)
+        gam = ht.get("gamma", float, 7.0, positive=True)
+        ht.finish()
+        # Tait inverted for p = rho0 g (surface - y)
+        pz = rho0 * g * np.maximum(surface - x[:, -1], 0.0)
+        rho = rho0 * (1.0 + gam * pz / (rho0 * c0**2)) ** (1.0 / gam)
+    if rho is None:
+        raise t.err("density", "missing required key (a number, an expression, or "
+                    "[block.hydrostatic])")
+    if u is not None and p is not None:
+        raise t.err("energy", "give either pressure or energy, not both")
+    return Block(name, kind, x, dx, rho, v, p, u)
+
+
+def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file):
+    lo_a, hi_a = np.array(lo), np.array(hi)
+    for i, b in enumerate(blocks):
+        if b.kind != 0:
+            continue
+        out = np.any((b.x < lo_a - 1e-12) | (b.x > hi_a + 1e-12), axis=1)
+        if out.any():
+            k = int(np.flatnonzero(out)[0])
+            raise SceneError(f"{int(out.sum())} particle(s) outside the domain, first at "
+                             f"{np.array2string(b.x[k], precision=5)}", file=file,
+                             key=f"block[{i}]")
+    # coincident particles (sort on a rounded key: exact duplicates within 1e-9 dx)
+    key = np.round(x / (1e-6 * dx_ref)).astype(np.int64)
+    _, idx, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        k = idx[np.flatnonzero(counts > 1)[0]]
+        raise SceneError(f"two particles at the same place {np.array2string(x[k], precision=5)} "
+                         f"(overlapping blocks?)", file=file, key="block")
+
+
+def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_max, kernel,
+             effects, density, pgrad, eos_name, smoothing, symm, grad_h, energy_form,
+             integrator, skin, rebuild, nformat, layout, newton, h_factor, prm, t_end,
+             t_frame, n_frames, dt_given, cfl, allow, output) -> Scene:
+    """Build State/Params/Config (imports JAX), evaluate the time-step limits."""
+    import jax
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from . import eos as eos_mod, neighbours, timestep
+    from .rhs import make_rhs
+    from .simulate import plan_steps
+    from .state import Config, Params, State
+
+    f = jnp.float64 if dtype == "float64" else jnp.float32
+    x = np.concatenate([b.x for b in blocks])
+    v = np.concatenate([b.v for b in blocks])
+    rho = np.concatenate([b.rho for b in blocks])
+    m = np.concatenate([b.rho * b.dx**dim for b in blocks])
+    kind = np.concatenate([np.full(len(b.x), b.kind, np.int32) for b in blocks])
+    has_walls = bool(np.any(kind != 0))
+    params = Params.create(dim, f, h_factor=h_factor, **prm)
+    eos = eos_mod.get(eos_name)
+    u = None
+    if eos.needs_energy:
+        us = []
+        for b in blocks:
+            if b.u is not None:
+                us.append(b.u)
+            elif b.p is not None:
+                us.append(b.p / ((float(params.gamma) - 1.0) * b.rho))
+            else:
+                raise SceneError(f"EOS {eos_name!r} needs 'pressure' or 'energy' in every "
+                                 f"block", file=file, key=f"block[{blocks.index(b)}]")
+        u = np.concatenate(us)
+        if np.any(u < 0):
+            raise SceneError("internal energy must be >= 0", file=file, key="block")
+    hvals = None
+    if smoothing == "variable":
+        hvals = h_factor * (m / rho) ** (1.0 / dim)
+    state = State(x=jnp.asarray(x, f), v=jnp.asarray(v, f), rho=jnp.asarray(rho, f),
+                  m=jnp.asarray(m, f), kind=jnp.asarray(kind),
+                  u=None if u is None else jnp.asarray(u, f),
+                  h=None if hvals is None else jnp.asarray(hvals, f))
+    cfg = Config(dim=dim, lo=tuple(lo), hi=tuple(hi), periodic=tuple(periodic), dx=dx_ref,
+                 h_max=h_max, kernel=kernel, effects=effects, density=density,
+                 pressure_gradient=pgrad, eos=eos_name, smoothing=smoothing,
+                 symmetrisation=symm, grad_h=grad_h, energy_form=energy_form,
+                 integrator=integrator, skin=skin, rebuild_every=max(rebuild, 1),
+                 neighbour_format=nformat, layout=layout, dtype=dtype,
+                 newton_iterations=newton, has_walls=has_walls)
+    # time-step limits from the initial state
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(state.x)
+    with neighbours.quiet():
+        rates, aux = jax.jit(make_rhs(cfg))(state, params, nbrs.idx)
+    limits = timestep.limits(state, params, rates, aux, cfg)
+    dt_lim = min(limits.values())
+    if not math.isfinite(dt_lim):
+        dt_lim = None
+    if dt_given == "auto":
+        if dt_lim is None:
+            raise SceneError("no time-step criterion applies (no forces, no sound speed): "
+                             "give time.dt", file=file, key="time.dt")
+        dt_target = cfl * dt_lim
+    else:
+        dt_target = dt_given
+        if dt_lim is not None and dt_given > dt_lim * (1 + 1e-9) and not allow:
+            crit = min(limits, key=limits.get)
+            raise SceneError(
+                f"dt = {dt_given:.6g} is above the {crit} limit {limits[crit]:.6g} "
+                f"(limits: {', '.join(f'{k} {v:.4g}' for k, v in limits.items() if math.isfinite(v))}); "
+                f"lower it or set time.allow_dt_above_limit = true", file=file, key="time.dt")
+    # steps per neighbour block: particles may move skin/4 per block
+    vmax0 = float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0
+    c_scale = float(np.max(np.asarray(aux.c)))
+    g = float(np.linalg.norm(prm.get("gravity", [0.0]))) if "gravity" in prm else 0.0
+    heights = x[:, -1].max() - x[:, -1].min()
+    v_scale = max(vmax0, math.sqrt(2 * g * heights), 0.1 * c_scale if eos_name in
+                  ("tait", "linear") else c_scale, 1e-30)
+    k = rebuild if rebuild > 0 else int(max(1, min(50, math.floor(0.25 * skin / (v_scale * dt_target)))))
+    spf, k, dt = plan_steps(t_frame, dt_target, k)
+    cfg = cfg.replace(rebuild_every=k)
+    params = Params(**{**params.__dict__, "dt": jnp.asarray(dt, f)})
+    return Scene(path=file, raw=raw, cfg=cfg, state=state, params=params, t_end=t_end,
+                 t_frame=t_frame, n_frames=n_frames, steps_per_frame=spf, dt=dt,
+                 limits=limits, allow_dt_above_limit=allow, output=output, blocks=blocks,
+                 name=name)
