@@ -45,7 +45,9 @@ class SceneError(ValueError):
 
 
 def _suggest(name, choices) -> str:
-    close = difflib.get_close_matches(str(name), list(choices), n=1)
+    choices = [str(c) for c in choices]
+    close = [c for c in choices if str(name) and (c.startswith(str(name)) or str(name) in c)]
+    close = close or difflib.get_close_matches(str(name), choices, n=1, cutoff=0.5)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return f"{hint}; allowed: {', '.join(map(str, choices))}"
 
@@ -55,7 +57,8 @@ DENSITY_NAMES = ("summation", "normalised_summation", "continuity")
 PRESSURE_NAMES = ("over_rho_squared", "over_rho_product")
 EFFECT_NAMES = ("gravity", "artificial_viscosity", "physical_viscosity", "energy")
 KIND_NAMES = {"fluid": 0, "wall": 1}
-SECTIONS = ("scene", "domain", "sph", "eos", "effects", "block", "time", "output")
+SECTIONS = ("scene", "domain", "sph", "eos", "effects", "block", "time", "output",
+            "resolved")  # [resolved]: written by jaxsph into output files, informative only
 
 
 class _Table:
@@ -287,6 +290,7 @@ def _build(raw: dict, file: str) -> Scene:
                            positive=True)
     newton = sph.get("newton_iterations", int, 2, nonneg=True)
     dx_ref = sph.get("dx", float, None, positive=True) if "dx" in sph.data else None
+    sph.finish()
     if grad_h and (smoothing != "variable" or density == "continuity"):
         raise SceneError("grad-h terms need smoothing = 'variable' and a summation density",
                          file=file, key="sph.grad_h")

@@ -228,7 +228,7 @@ class Simulation:
 
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
-        dt = float(self.params.dt)
+        dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
         step = self.step0
         if writer and write_initial:
             writer(self.carry.state, self.aux(self.carry.state), self.t0, step)

@@ -1,0 +1,31 @@
+"""Shared builders for tests: small states and configurations."""
+import numpy as np
+import jax.numpy as jnp
+
+from jaxsph.state import Config, Params, State
+from jaxsph import neighbours
+
+
+def random_cloud(n=12, dim=2, seed=0, spread=1.0, dtype=jnp.float64, energy=False,
+                 lo=None):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.0, spread, (n, dim))
+    v = rng.normal(0.0, 0.3, (n, dim))
+    rho = rng.uniform(0.9, 1.1, n)
+    m = rng.uniform(0.8, 1.2, n) * 0.01
+    u = rng.uniform(1.0, 2.0, n) if energy else None
+    return State(x=jnp.asarray(x, dtype), v=jnp.asarray(v, dtype), rho=jnp.asarray(rho, dtype),
+                 m=jnp.asarray(m, dtype), kind=jnp.zeros(n, jnp.int32),
+                 u=None if u is None else jnp.asarray(u, dtype))
+
+
+def cfg_for(dim=2, lo=-1.0, hi=2.0, h=0.4, **kw):
+    base = dict(dim=dim, lo=(lo,) * dim, hi=(hi,) * dim, periodic=(False,) * dim,
+                dx=h / 1.3, h_max=h, skin=0.0, dtype="float64")
+    base.update(kw)
+    return Config(**base)
+
+
+def neighbour_idx(state, cfg):
+    search = neighbours.make(cfg, warn=False)
+    return search.allocate(state.x).idx

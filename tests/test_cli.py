@@ -1,0 +1,86 @@
+"""`jaxsph run` / `jaxsph info` as a user runs them: output layout, errors, exit codes."""
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxsph.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
+
+
+def test_run_writes_the_documented_layout(tmp_path, capsys):
+    out = tmp_path / "tg.h5"
+    rc = main(["run", TG, "--out", str(out), "--t-end", "0.02",
+               "--set", "time.output_every=0.01", "--set", "block.0.dx=0.05"])
+    assert rc == 0
+    err = capsys.readouterr().err
+    assert "steps/s" in err and "ETA" in err
+    with h5py.File(out, "r") as f:
+        assert f.attrs["dim"] == 2 and "jaxsph_version" in f.attrs
+        assert "[sph]" in f.attrs["config"]
+        n = f["mass"].shape[0]
+        assert n == 400
+        assert f["position"].shape == (3, n, 2) and f["velocity"].shape == (3, n, 2)
+        assert f["density"].shape == (3, n) and f["pressure"].shape == (3, n)
+        assert "energy" not in f
+        np.testing.assert_allclose(f["time"][:], [0.0, 0.01, 0.02], rtol=1e-9)
+        assert f["kind"][:].sum() == 0
+        assert f["position"].compression == "gzip"
+    assert (tmp_path / "tg.xdmf").exists()
+    # the resolved scene in the file runs again
+    cfg = tmp_path / "again.toml"
+    with h5py.File(out, "r") as f:
+        cfg.write_text(f.attrs["config"])
+    assert main(["info", str(cfg)]) == 0
+
+
+def test_existing_output_refused_without_overwrite(tmp_path, capsys):
+    out = tmp_path / "x.h5"
+    out.write_bytes(b"")
+    rc = main(["run", TG, "--out", str(out), "--t-end", "0.01", "--set", "block.0.dx=0.05"])
+    assert rc == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+BAD = [
+    ("sph.kernel", '"cubic"', "unknown value 'cubic' (did you mean 'cubic_spline'?)"),
+    ("eos.type", '"tate"', "unknown value 'tate' (did you mean 'tait'?)"),
+    ("sph.h_factor", "-1.0", "sph.h_factor: must be positive, got -1.0"),
+    ("eos.c0", "0.0", "eos.c0: must be positive, got 0.0"),
+    ("block.0.dx", "0.0", "block[0].dx: must be positive, got 0.0"),
+    ("time.dt", "0.01", "time.dt: dt = 0.01 is above the cfl_viscous limit"),
+    ("sph.integrator", '"rk4"', "unknown value 'rk4'"),
+    ("effects.gravty", "[0.0, -1.0]", "effects.gravty: unknown effect (did you mean 'gravity'?)"),
+]
+
+
+@pytest.mark.parametrize("key,value,message", BAD, ids=[b[0] for b in BAD])
+def test_bad_input_one_line_exit_2(key, value, message):
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "info", TG, "--set", f"{key}={value}"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxsph: error: "), r.stderr
+    assert message in lines[0]
+    assert "Traceback" not in r.stderr
+
+
+def test_unreadable_toml_names_the_line(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[scene]\ndim = 2\nname = \n")
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "info", str(bad)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "line 3" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_info_lists_terms_and_limits(capsys):
+    assert main(["info", TG]) == 0
+    out = capsys.readouterr().out
+    assert "terms        continuity, pressure, physical_viscosity" in out
+    assert "morris" in out and "cfl_viscous" in out

@@ -1,0 +1,78 @@
+"""Neighbour lists against brute force; overflow is detected and handled."""
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import neighbours
+from jaxsph.kernels import get as get_kernel
+from helpers import cfg_for
+
+
+def _brute(x, cfg):
+    rc = get_kernel(cfg.kernel).kappa * cfg.h_max
+    box = np.array(cfg.box)
+    out = set()
+    for i, j in itertools.permutations(range(len(x)), 2):
+        d = x[i] - x[j]
+        for a in range(cfg.dim):
+            if cfg.periodic[a]:
+                d[a] -= box[a] * np.round(d[a] / box[a])
+        if np.linalg.norm(d) < rc:
+            out.add((i, j))
+    return out
+
+
+def _listed(nbrs, n, fmt):
+    idx = np.asarray(nbrs.idx)
+    if fmt == "sparse":
+        return {(int(i), int(j)) for i, j in idx.T if i < n and j < n}
+    return {(i, int(j)) for i in range(n) for j in idx[i] if j < n}
+
+
+@pytest.mark.parametrize("fmt", ["sparse", "dense"])
+@pytest.mark.parametrize("dim,periodic", [(1, (False,)), (2, (True, False)), (2, (True, True)),
+                                          (3, (False, True, False))])
+def test_matches_brute_force(dim, periodic, fmt):
+    rng = np.random.default_rng(dim)
+    n = 300 if dim > 1 else 60
+    cfg = cfg_for(dim=dim, lo=0.0, hi=1.0, h=0.06 if dim < 3 else 0.09, periodic=periodic,
+                  neighbour_format=fmt, skin=0.02)
+    x = rng.uniform(0.0, 1.0, (n, dim))
+    search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(jnp.asarray(x))
+    listed = _listed(nbrs, n, fmt)
+    exact = _brute(x, cfg)
+    assert exact <= listed  # every pair within kappa h is listed (skin pairs may be extra)
+    # after moving every particle by less than skin/4, the (possibly not rebuilt) list
+    # still holds every pair within kappa h
+    x2 = x + rng.uniform(-1, 1, x.shape) * 0.02 / 4 / np.sqrt(dim)
+    x2 = np.where(np.array(periodic), np.mod(x2, 1.0), x2)
+    nb2 = search.update(jnp.asarray(x2), nbrs)
+    assert not bool(nb2.did_buffer_overflow)
+    assert _brute(x2, cfg) <= _listed(nb2, n, fmt)
+
+
+def test_overflow_is_flagged_and_capacity_grows():
+    rng = np.random.default_rng(3)
+    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True), skin=0.01)
+    x = rng.uniform(0, 1, (400, 2))
+    search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(jnp.asarray(x))
+    # squeeze the particles into a quarter of the box: many more pairs
+    nb2 = search.update(jnp.asarray(x * 0.5), nbrs)
+    assert bool(nb2.did_buffer_overflow)
+    occ = neighbours.occupancy(search.allocate(jnp.asarray(x * 0.5)), 400)
+    cap = neighbours.rounded_capacity(occ, 400, False)
+    assert cap >= 1.25 * occ and (cap / 400 / neighbours.CAPACITY_STEP) == int(cap / 400 / neighbours.CAPACITY_STEP)
+    padded = neighbours.with_capacity(search.allocate(jnp.asarray(x * 0.5)), cap, 400)
+    assert padded.idx.shape[1] == cap
+    assert not bool(search.update(jnp.asarray(x * 0.5 + 1e-4), padded).did_buffer_overflow)
+
+
+def test_narrow_box_warns_all_pairs():
+    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.2, periodic=(True, True), skin=0.05)
+    assert not neighbours.uses_cell_list(cfg)
+    with pytest.warns(RuntimeWarning, match="all pairs"):
+        neighbours.make(cfg)

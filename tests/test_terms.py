@@ -1,0 +1,125 @@
+"""Each term on a few particles against a direct, loop-by-loop evaluation of the formula."""
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import kernels
+from jaxsph.rhs import make_rhs
+from jaxsph.state import Params
+from helpers import cfg_for, neighbour_idx, random_cloud
+
+H = 0.4
+
+
+def _loops(state, prm, cfg):
+    """Reference rates by explicit double loops (the formulas of the lecture notes)."""
+    k = kernels.get(cfg.kernel)
+    x, v, rho, m = (np.asarray(a) for a in (state.x, state.v, state.rho, state.m))
+    u = None if state.u is None else np.asarray(state.u)
+    n, d = x.shape
+    h = float(prm.h_factor) * cfg.dx
+    W = lambda r: float(k.w(jnp.asarray(r), h, d))
+    dW = lambda r: float(k.dw_dr(jnp.asarray(r), h, d))
+    if cfg.density == "summation":
+        rho = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j])) for j in range(n))
+                        for i in range(n)])
+    g, c0, rho0, gam = float(prm.gamma), float(prm.c0), float(prm.rho0), float(prm.gamma)
+    if cfg.eos == "tait":
+        B = c0**2 * rho0 / gam
+        p = B * ((rho / rho0) ** gam - 1)
+        c = c0 * (rho / rho0) ** ((gam - 1) / 2)
+    else:  # gamma_law
+        p = (gam - 1) * rho * u
+        c = np.sqrt(gam * (gam - 1) * u)
+    dv = np.zeros((n, d)); drho = np.zeros(n); du = np.zeros(n)
+    alpha, beta = float(prm.alpha), float(prm.beta)
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            xij = x[i] - x[j]; r = np.linalg.norm(xij)
+            if r >= k.kappa * h:
+                continue
+            gradW = dW(r) * xij / r
+            vij = v[i] - v[j]
+            if "pressure" in cfg.effects:
+                if cfg.pressure_gradient == "over_rho_squared":
+                    dv[i] -= m[j] * (p[i] / rho[i]**2 + p[j] / rho[j]**2) * gradW
+                else:
+                    dv[i] -= m[j] * (p[i] + p[j]) / (rho[i] * rho[j]) * gradW
+            Pi = 0.0
+            if "artificial_viscosity" in cfg.effects and vij @ xij < 0:
+                phi = 0.1 * h
+                mu = h * (vij @ xij) / (r * r + phi * phi)
+                Pi = (-alpha * 0.5 * (c[i] + c[j]) * mu + beta * mu * mu) / (0.5 * (rho[i] + rho[j]))
+                dv[i] -= m[j] * Pi * gradW
+            if "physical_viscosity" in cfg.effects:
+                mu_d = float(prm.mu)
+                dv[i] += m[j] * 2 * mu_d * (xij @ gradW) / (rho[i] * rho[j] * (r * r + 0.01 * h * h)) * vij
+            if "continuity" in cfg.effects:
+                drho[i] += m[j] * vij @ gradW
+            if "energy" in cfg.effects:
+                if cfg.energy_form == "asymmetric":
+                    du[i] += m[j] * (p[i] / rho[i]**2 + 0.5 * Pi) * vij @ gradW
+                else:
+                    du[i] += 0.5 * m[j] * (p[i] / rho[i]**2 + p[j] / rho[j]**2 + Pi) * vij @ gradW
+        if "gravity" in cfg.effects:
+            dv[i] += np.asarray(prm.gravity)
+    return dv, drho, du, rho, p
+
+
+CASES = [
+    dict(kernel="cubic_spline", effects=("pressure",), density="summation", eos="tait"),
+    dict(kernel="quintic", effects=("pressure",), density="summation", eos="tait",
+         pressure_gradient="over_rho_product"),
+    dict(kernel="quintic_spline", effects=("continuity", "pressure", "artificial_viscosity",
+                                           "gravity"), density="continuity", eos="tait"),
+    dict(kernel="bell", effects=("continuity", "pressure", "physical_viscosity"),
+         density="continuity", eos="tait"),
+    dict(kernel="gaussian", effects=("pressure", "artificial_viscosity", "energy"),
+         density="summation", eos="gamma_law"),
+    dict(kernel="quadratic", effects=("pressure", "artificial_viscosity", "energy"),
+         density="summation", eos="gamma_law", energy_form="symmetric"),
+]
+
+
+@pytest.mark.parametrize("fmt", ["sparse", "dense"])
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join([c["kernel"], *c["effects"]]))
+def test_rates_match_loops(case, fmt):
+    energy = case["eos"] == "gamma_law"
+    state = random_cloud(n=14, energy=energy)
+    cfg = cfg_for(h=H, neighbour_format=fmt, **case)
+    prm = Params.create(2, jnp.float64, h_factor=1.3, c0=3.0, rho0=1.0,
+                        gamma=1.4 if energy else 7.0, alpha=0.8, beta=1.5, mu=0.05,
+                        gravity=[0.0, -9.81])
+    rates, aux = make_rhs(cfg)(state, prm, neighbour_idx(state, cfg))
+    dv, drho, du, rho, p = _loops(state, prm, cfg)
+    np.testing.assert_allclose(np.asarray(aux.rho), rho, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(aux.p), p, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(rates.dv), dv, rtol=1e-10, atol=1e-10)
+    if "continuity" in cfg.effects:
+        np.testing.assert_allclose(np.asarray(rates.drho), drho, rtol=1e-10, atol=1e-12)
+    if "energy" in cfg.effects:
+        np.testing.assert_allclose(np.asarray(rates.du), du, rtol=1e-10, atol=1e-12)
+
+
+def test_two_particles_by_hand():
+    """Two particles at distance 0.5 h, cubic spline, 1D, linear EOS: numbers by hand."""
+    h = 1.0
+    from jaxsph.state import Config, State
+    st = State(x=jnp.array([[0.0], [0.5]]), v=jnp.zeros((2, 1)), rho=jnp.ones(2),
+               m=jnp.array([1.0, 1.0]), kind=jnp.zeros(2, jnp.int32))
+    cfg = Config(dim=1, lo=(-5.0,), hi=(5.0,), periodic=(False,), dx=1.0, h_max=h,
+                 effects=("pressure",), density="summation", eos="linear", dtype="float64")
+    prm = Params.create(1, jnp.float64, h_factor=1.0, c0=1.0)
+    rates, aux = make_rhs(cfg)(st, prm, neighbour_idx(st, cfg))
+    # W(0) = 2/3, W(0.5) = 2/3 - 1/4 + 1/16 = 0.4791666..; rho = 2/3 + 0.47916 = 1.14583
+    rho = 2 / 3 + (2 / 3 - 0.25 + 0.0625)
+    assert float(aux.rho[0]) == pytest.approx(rho, rel=1e-14)
+    # dW/dr(0.5) = -2q + 1.5 q^2 = -1 + 0.375 = -0.625; grad_0 W_01 = dW/dr * (x0-x1)/r = +0.625
+    p = rho  # c = 1
+    a0 = -1.0 * (2 * p / rho**2) * 0.625
+    assert float(rates.dv[0, 0]) == pytest.approx(a0, rel=1e-13)
+    assert float(rates.dv[1, 0]) == pytest.approx(-a0, rel=1e-13)
