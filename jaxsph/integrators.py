@@ -7,6 +7,9 @@ with ``f(state) -> (Rates, Aux)`` the right-hand side for the current neighbour 
 * ``euler`` -- the explicit scheme of the lecture notes (Sobieski 2024, 'Dyskretyzacja
   czasu'): rho^{n+1} = rho^n + dt drho/dt, v^{n+1} = v^n + dt dv/dt,
   x^{n+1} = x^n + dt v^{n+1} (positions from the new velocity).  One evaluation.
+  For the (rho, v) pair this is forward Euler: the acoustic mode of weakly-compressible
+  SPH grows by sqrt(1 + (omega dt)^2) per step unless viscosity damps it (the 2D dam
+  break with alpha = 0.1 blows up by t = 0.02 s); use leapfrog there.
 * ``leapfrog`` -- kick-drift-kick (Verlet 1967; Springel 2005 sec. 5): half kick with
   the rates of step n, full drift, rates at the drifted state (velocity predicted to
   v^n + dt a^n for velocity-dependent terms), second half kick.  The rates are carried

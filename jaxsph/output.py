@@ -209,10 +209,9 @@ class FrameWriter:
             self._comp = {"compression": compression, "shuffle": True}
 
         # --- create the file ------------------------------------------------
-        if not overwrite:
-            for p in (self.path, self.xdmf_path):
-                if p.exists():
-                    raise OutputExistsError(p)
+        # the .xdmf sidecar is derived from the .h5 and always rewritten
+        if not overwrite and self.path.exists():
+            raise OutputExistsError(self.path)
         parent = self.path.parent
         if not parent.is_dir():
             raise OSError(

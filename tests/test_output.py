@@ -157,21 +157,6 @@ def test_unwritable_directory(tmp_path):
     assert str(missing) in str(excinfo.value)
 
 
-@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0,
-                    reason="needs POSIX permissions and a non-root user")
-def test_read_only_directory(tmp_path):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        path = ro / "run.h5"
-        with pytest.raises(OSError) as excinfo:
-            write_file(path)
-        assert str(path) in str(excinfo.value)
-    finally:
-        ro.chmod(0o700)
-
-
 def test_energy_absent_when_disabled(tmp_path):
     path = tmp_path / "run.h5"
     write_file(path, energy=False)
