@@ -19,12 +19,34 @@ def _loops(state, prm, cfg):
     x, v, rho, m = (np.asarray(a) for a in (state.x, state.v, state.rho, state.m))
     u = None if state.u is None else np.asarray(state.u)
     n, d = x.shape
-    h = float(prm.h_factor) * cfg.dx
-    W = lambda r: float(k.w(jnp.asarray(r), h, d))
-    dW = lambda r: float(k.dw_dr(jnp.asarray(r), h, d))
+    a = float(prm.h_factor)
+    if cfg.smoothing == "constant":
+        hp = np.full(n, a * cfg.dx)
+    else:
+        hp = np.minimum(a * (m / rho) ** (1.0 / d), cfg.h_max)
+    sym = {"mean": lambda p, q: 0.5 * (p + q), "harmonic": lambda p, q: 2 * p * q / (p + q),
+           "min": min, "max": max}
+
+    def W(r, i=0, j=0):
+        if cfg.symmetrisation == "kernel_average" and cfg.smoothing == "variable":
+            return 0.5 * (float(k.w(jnp.asarray(r), hp[i], d)) + float(k.w(jnp.asarray(r), hp[j], d)))
+        hij = sym[cfg.symmetrisation](hp[i], hp[j])
+        return float(k.w(jnp.asarray(r), hij, d))
+
+    def dW(r, i=0, j=0):
+        if cfg.symmetrisation == "kernel_average" and cfg.smoothing == "variable":
+            return 0.5 * (float(k.dw_dr(jnp.asarray(r), hp[i], d)) + float(k.dw_dr(jnp.asarray(r), hp[j], d)))
+        hij = sym[cfg.symmetrisation](hp[i], hp[j])
+        return float(k.dw_dr(jnp.asarray(r), hij, d))
+
+    rho_prev = rho
     if cfg.density == "summation":
-        rho = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j])) for j in range(n))
+        rho = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j]), i, j) for j in range(n))
                         for i in range(n)])
+    elif cfg.density == "normalised_summation":
+        rho = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j]), i, j) for j in range(n))
+                        / sum(m[j] / rho_prev[j] * W(np.linalg.norm(x[i] - x[j]), i, j)
+                              for j in range(n)) for i in range(n)])
     g, c0, rho0, gam = float(prm.gamma), float(prm.c0), float(prm.rho0), float(prm.gamma)
     if cfg.eos == "tait":
         B = c0**2 * rho0 / gam
@@ -40,9 +62,8 @@ def _loops(state, prm, cfg):
             if i == j:
                 continue
             xij = x[i] - x[j]; r = np.linalg.norm(xij)
-            if r >= k.kappa * h:
-                continue
-            gradW = dW(r) * xij / r
+            h = 0.5 * (hp[i] + hp[j])  # the mean h of Pi_ij and of Morris' eta
+            gradW = dW(r, i, j) * xij / r
             vij = v[i] - v[j]
             if "pressure" in cfg.effects:
                 if cfg.pressure_gradient == "over_rho_squared":
@@ -82,11 +103,21 @@ CASES = [
          density="summation", eos="gamma_law"),
     dict(kernel="quadratic", effects=("pressure", "artificial_viscosity", "energy"),
          density="summation", eos="gamma_law", energy_form="symmetric"),
+    dict(kernel="cubic_spline", effects=("pressure", "artificial_viscosity"),
+         density="normalised_summation", eos="tait"),
+] + [
+    dict(kernel="cubic_spline", effects=("pressure", "artificial_viscosity", "energy"),
+         density="summation", eos="gamma_law", smoothing="variable", symmetrisation=s)
+    for s in ("mean", "harmonic", "min", "max", "kernel_average")
+] + [
+    dict(kernel="quintic", effects=("continuity", "pressure", "physical_viscosity"),
+         density="continuity", eos="tait", smoothing="variable", symmetrisation="harmonic"),
 ]
 
 
 @pytest.mark.parametrize("fmt", ["sparse", "dense"])
-@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join([c["kernel"], *c["effects"]]))
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(
+    [c["kernel"], c["density"], c.get("symmetrisation", "const"), *c["effects"]]))
 def test_rates_match_loops(case, fmt):
     energy = case["eos"] == "gamma_law"
     state = random_cloud(n=14, energy=energy)
@@ -123,3 +154,24 @@ def test_two_particles_by_hand():
     a0 = -1.0 * (2 * p / rho**2) * 0.625
     assert float(rates.dv[0, 0]) == pytest.approx(a0, rel=1e-13)
     assert float(rates.dv[1, 0]) == pytest.approx(-a0, rel=1e-13)
+
+
+def test_grad_h_density_is_self_consistent():
+    """With grad-h terms, rho_i = sum_j m_j W(r_ij, h_i) and h_i = a (m_i/rho_i)^(1/d)
+    hold together after the Newton steps, and Omega_i matches its definition."""
+    state = random_cloud(n=40, spread=1.0, seed=4, energy=True)
+    cfg = cfg_for(h=0.6, smoothing="variable", grad_h=True, newton_iterations=6,
+                  effects=("pressure", "energy"), density="summation", eos="gamma_law")
+    prm = Params.create(2, jnp.float64, h_factor=1.3, gamma=1.4)
+    rates, aux = make_rhs(cfg)(state, prm, neighbour_idx(state, cfg))
+    k = kernels.get(cfg.kernel)
+    x, m = np.asarray(state.x), np.asarray(state.m)
+    h, rho = np.asarray(aux.h), np.asarray(aux.rho)
+    resid6 = np.max(np.abs(h / (1.3 * (m / rho) ** 0.5) - 1))
+    assert resid6 < 1e-6  # from a cold start (h from the input density) in 6 Newton steps
+    _, aux2 = make_rhs(cfg.replace(newton_iterations=2))(state, prm, neighbour_idx(state, cfg))
+    resid2 = np.max(np.abs(np.asarray(aux2.h) / (1.3 * (m / np.asarray(aux2.rho)) ** 0.5) - 1))
+    assert resid6 < 0.1 * resid2  # Newton converges
+    r = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    direct = np.array([np.sum(m * np.asarray(k.w(jnp.asarray(r[i]), h[i], 2))) for i in range(len(m))])
+    np.testing.assert_allclose(rho, direct, rtol=1e-10)
