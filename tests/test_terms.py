@@ -160,7 +160,7 @@ def test_grad_h_density_is_self_consistent():
     """With grad-h terms, rho_i = sum_j m_j W(r_ij, h_i) and h_i = a (m_i/rho_i)^(1/d)
     hold together after the Newton steps, and Omega_i matches its definition."""
     state = random_cloud(n=40, spread=1.0, seed=4, energy=True)
-    cfg = cfg_for(h=0.6, smoothing="variable", grad_h=True, newton_iterations=6,
+    cfg = cfg_for(h=0.6, smoothing="variable", grad_h=True, newton_iterations=8,
                   effects=("pressure", "energy"), density="summation", eos="gamma_law")
     prm = Params.create(2, jnp.float64, h_factor=1.3, gamma=1.4)
     rates, aux = make_rhs(cfg)(state, prm, neighbour_idx(state, cfg))
@@ -168,7 +168,8 @@ def test_grad_h_density_is_self_consistent():
     x, m = np.asarray(state.x), np.asarray(state.m)
     h, rho = np.asarray(aux.h), np.asarray(aux.rho)
     resid6 = np.max(np.abs(h / (1.3 * (m / rho) ** 0.5) - 1))
-    assert resid6 < 1e-6  # from a cold start (h from the input density) in 6 Newton steps
+    # from a cold start (h from an input density 2.5x off; steps are capped at +-30%)
+    assert resid6 < 1e-10
     _, aux2 = make_rhs(cfg.replace(newton_iterations=2))(state, prm, neighbour_idx(state, cfg))
     resid2 = np.max(np.abs(np.asarray(aux2.h) / (1.3 * (m / np.asarray(aux2.rho)) ** 0.5) - 1))
     assert resid6 < 0.1 * resid2  # Newton converges
