@@ -36,9 +36,10 @@ def row(n_side: int, dtype: str, steps: int, extra: list[str]) -> dict:
         jax.config.update("jax_enable_x64", True)
     from jaxsph.scene import load
     from jaxsph.simulate import Simulation
-    sets = [f"block.0.dx={1.0 / n_side}", f'scene.dtype="{dtype}"', "sph.rebuild_every=10",
-            "sph.skin=0.3"] + extra
+    sets = [f"block.0.dx={1.0 / n_side}", f'scene.dtype="{dtype}"'] + extra
     sc = load(CASE, sets, t_end=1.0)
+    k = sc.cfg.rebuild_every  # from the scene: a block moves particles <= skin/4
+    steps = -(-steps // k) * k
     t0 = time.perf_counter()
     sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=steps * sc.dt, n_frames=1,
                      steps_per_frame=steps, log=lambda m: None)
@@ -53,7 +54,7 @@ def row(n_side: int, dtype: str, steps: int, extra: list[str]) -> dict:
     return {"N": sc.n_particles, "dtype": dtype, "steps": steps, "seconds": el,
             "rate": sc.n_particles * steps / el, "compile_s": compile_s,
             "flags": int(out[2]), "terms": ",".join(sc.cfg.effects),
-            "format": sc.cfg.neighbour_format, "layout": sc.cfg.layout}
+            "format": sc.cfg.neighbour_format, "layout": sc.cfg.layout, "k": k}
 
 
 def main():
@@ -69,8 +70,12 @@ def main():
     steps = 60 if a.quick else a.steps
     plan = [("baseline", n, dt, []) for n in (50, 100) for dt in ("float32", "float64")]
     if not a.quick:
-        plan += [("dense list", 100, "float32", ['sph.neighbour_format="dense"']),
-                 ("aos layout", 100, "float32", ['sph.layout="aos"'])]
+        plan += [("sparse list", 100, "float32", ['sph.neighbour_format="sparse"']),
+                 ("dense list", 100, "float32", ['sph.neighbour_format="dense"']),
+                 ("sparse, aos layout", 100, "float32",
+                  ['sph.neighbour_format="sparse"', 'sph.layout="aos"']),
+                 ("dense, aos layout", 100, "float32",
+                  ['sph.neighbour_format="dense"', 'sph.layout="aos"'])]
         plan += [(name, 100, "float32", extra) for name, extra in EFFECTS.items()]
     import jax
     print(f"# jaxsph throughput, 2D Taylor-Green; {platform.processor() or platform.machine()}, "
@@ -81,7 +86,7 @@ def main():
         spec = json.dumps({"n_side": n, "dtype": dt, "steps": steps, "extra": extra})
         r = subprocess.run([sys.executable, __file__, "--row", spec], capture_output=True,
                            text=True)
-        if r.returncode:
+        if r.returncode:  # a failed row is shown, not hidden
             print(f"{name:<30} failed: {r.stderr.strip().splitlines()[-1]}")
             continue
         d = json.loads(r.stdout.strip().splitlines()[-1])

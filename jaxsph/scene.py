@@ -284,7 +284,7 @@ def _build(raw: dict, file: str) -> Scene:
     integrator = sph.get("integrator", str, "euler", choices=INTEGRATOR_NAMES)
     skin_h = sph.get("skin", float, 0.3, nonneg=True)
     rebuild = sph.get("rebuild_every", int, 0, nonneg=True)
-    nformat = sph.get("neighbour_format", str, "sparse", choices=("sparse", "dense"))
+    nformat = sph.get("neighbour_format", str, "dense", choices=("sparse", "dense"))
     layout = sph.get("layout", str, "soa", choices=("soa", "aos"))
     h_max_factor = sph.get("h_max_factor", float, 1.0 if smoothing == "constant" else 1.5,
                            positive=True)
