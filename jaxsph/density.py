@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .smoothing import own_kernel
 from .terms import Contribution
 
 __all__ = ["summation", "normalised_summation", "continuity", "SUMMATIONS",
@@ -51,7 +52,7 @@ def solve_h_and_density(pairs, kern, m, h0, params, cfg):
 
     def sums(h):
         hi = pairs.at_i(h)
-        w, f, dwdh = _own(kern, pairs.r, hi, cfg)
+        w, f, dwdh = own_kernel(kern, pairs.r, hi, cfg)
         w0 = kern.w(zero, h, d)
         dw0 = kern.dw_dh(zero, h, d)
         return (pairs.sum(mj * w) + m * w0, pairs.sum(mj * dwdh) + m * dw0, w, f)
@@ -67,7 +68,3 @@ def solve_h_and_density(pairs, kern, m, h0, params, cfg):
     omega = 1.0 + h / (d * rho) * drho_dh
     return h, rho, omega, w, f
 
-
-def _own(kern, r, h, cfg):
-    from .smoothing import own_kernel
-    return own_kernel(kern, r, h, cfg)

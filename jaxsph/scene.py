@@ -388,8 +388,6 @@ def _build(raw: dict, file: str) -> Scene:
     out_t = _Table(raw.get("output", {}), "output", file)
     output = out_t.get("file", str, None)
     out_t.finish()
-    if "resolved" in raw:
-        pass  # the resolved block of a written scene is informative only
 
     h0 = h_factor * dx_ref
     h_max = h_max_factor * h0
@@ -510,7 +508,6 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     else:  # frame: `layers` rows of particles outside the box lo..hi on the given sides
         layers = t.get("layers", int, 3, positive=True)
         sides = t.get("sides", list, ["left", "right", "bottom"])
-        names = ["left", "right", "bottom", "top", "front", "back"][: 2 * dim]
         names = {1: ["left", "right"], 2: ["left", "right", "bottom", "top"],
                  3: ["left", "right", "front", "back", "bottom", "top"]}[dim]
         for s in sides:
