@@ -21,13 +21,17 @@ __all__ = ["summation", "normalised_summation", "continuity", "SUMMATIONS",
            "solve_h_and_density"]
 
 
-def summation(pairs, m, rho_prev, W, w_self):
-    return pairs.sum(pairs.at_j(m) * W) + m * w_self
+def summation(pairs, m, rho_prev, W, w_self, extra=None):
+    """``extra`` = (sum m_j W_ij, sum (m_j/rho_j) W_ij) over ghost images, or None."""
+    rho = pairs.sum(pairs.at_j(m) * W) + m * w_self
+    return rho if extra is None else rho + extra[0]
 
 
-def normalised_summation(pairs, m, rho_prev, W, w_self):
+def normalised_summation(pairs, m, rho_prev, W, w_self, extra=None):
     num = pairs.sum(pairs.at_j(m) * W) + m * w_self
     den = pairs.sum(pairs.at_j(m / rho_prev) * W) + m / rho_prev * w_self
+    if extra is not None:
+        num, den = num + extra[0], den + extra[1]
     return num / den
 
 

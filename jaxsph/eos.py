@@ -15,7 +15,7 @@ constant term (``Params.gas_rt_m``).  Equations from the lecture notes (Sobieski
 """
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax.numpy as jnp
 
@@ -27,6 +27,7 @@ class EquationOfState(NamedTuple):
     sound_speed: Callable  # (rho, u, params) -> c
     needs_energy: bool
     reference: str
+    density: Optional[Callable] = None  # (p, u, params) -> rho, the inverse (wall pressure)
 
 
 def _ideal_p(rho, u, prm):
@@ -54,6 +55,19 @@ def _tait_c(rho, u, prm):
     return prm.c0 * (rho / prm.rho0) ** (0.5 * (prm.gamma - 1.0))
 
 
+def _tait_rho(p, u, prm):
+    b = prm.c0**2 * prm.rho0 / prm.gamma
+    return prm.rho0 * jnp.maximum(1.0 + p / b, 1e-6) ** (1.0 / prm.gamma)
+
+
+def _ideal_rho(p, u, prm):
+    return prm.rho0 * jnp.maximum(1.0 + p / prm.gas_rt_m, 1e-6)
+
+
+def _linear_rho(p, u, prm):
+    return p / prm.c0**2
+
+
 def _linear_p(rho, u, prm):
     return prm.c0**2 * rho
 
@@ -63,10 +77,13 @@ def _linear_c(rho, u, prm):
 
 
 EOS: dict[str, EquationOfState] = {
-    "ideal_gas": EquationOfState(_ideal_p, _ideal_c, False, "relative ideal gas (Sobieski 2024)"),
+    "ideal_gas": EquationOfState(_ideal_p, _ideal_c, False, "relative ideal gas (Sobieski 2024)",
+                                   _ideal_rho),
     "gamma_law": EquationOfState(_gamma_p, _gamma_c, True, "p = (gamma-1) rho u (Monaghan 1992)"),
-    "tait": EquationOfState(_tait_p, _tait_c, False, "Tait / Cole (Monaghan 1994, Batchelor 1967)"),
-    "linear": EquationOfState(_linear_p, _linear_c, False, "p = c^2 rho (Sobieski 2024)"),
+    "tait": EquationOfState(_tait_p, _tait_c, False, "Tait / Cole (Monaghan 1994, Batchelor 1967)",
+                              _tait_rho),
+    "linear": EquationOfState(_linear_p, _linear_c, False, "p = c^2 rho (Sobieski 2024)",
+                                _linear_rho),
 }
 
 

@@ -61,8 +61,13 @@ def _fields(s, r, aux, dt, cfg: Config, base=None):
     return v, rho, u, h
 
 
+def _shifted(x, r):
+    """Positions plus the particle-shifting displacement of the rates, if any."""
+    return x if r.shift is None else x + r.shift
+
+
 def _fix_walls(new, old, cfg):
-    """Non-fluid particles keep their position and velocity (walls, next issue)."""
+    """Non-fluid particles keep their position and their prescribed velocity."""
     if not cfg.has_walls:
         return new
     moving = (old.kind == FLUID)[:, None]
@@ -78,7 +83,7 @@ def euler(cfg: Config) -> Integrator:
         s = carry.state
         r, aux = f(s)
         v, rho, u, h = _fields(s, r, aux, dt, cfg)
-        new = replace(s, v=v, x=s.x + dt * v, rho=rho, u=u, h=h)
+        new = replace(s, v=v, x=_shifted(s.x + dt * v, r), rho=rho, u=u, h=h)
         return Carry(_fix_walls(new, s, cfg), r, aux)
 
     return Integrator(init, step, 1)
@@ -97,7 +102,7 @@ def leapfrog(cfg: Config) -> Integrator:
         vh = s.v + half * r.dv
         rhoh = s.rho + half * r.drho if cfg.density == "continuity" else s.rho
         uh = s.u + half * r.du if r.du is not None else s.u
-        x1 = s.x + dt * vh
+        x1 = _shifted(s.x + dt * vh, r)
         pred = replace(s, x=x1, v=vh + half * r.dv,
                        rho=rhoh + half * r.drho if cfg.density == "continuity" else s.rho,
                        u=uh + half * r.du if r.du is not None else s.u)
@@ -126,7 +131,7 @@ def predictor_corrector(cfg: Config) -> Integrator:
         v, rho, u, h = _fields(pred, r1, aux1, half, cfg, base=s)
         mid = replace(s, v=v, x=s.x + half * v, rho=rho, u=u, h=h)
         twice = lambda a, b: None if a is None else 2.0 * a - b
-        new = replace(s, x=2.0 * mid.x - s.x, v=2.0 * mid.v - s.v,
+        new = replace(s, x=_shifted(2.0 * mid.x - s.x, r0), v=2.0 * mid.v - s.v,
                       rho=2.0 * mid.rho - s.rho if cfg.density == "continuity" else aux1.rho,
                       u=twice(mid.u, s.u), h=mid.h)
         return Carry(_fix_walls(new, s, cfg), r1, aux1)

@@ -60,8 +60,11 @@ class Pairs:
     dense: bool
 
     @classmethod
-    def build(cls, x, idx, cfg) -> "Pairs":
+    def build(cls, x, idx, cfg, xj=None) -> "Pairs":
+        """Pairs of the list ``idx``; ``xj`` (default x) gives the senders' positions
+        (mirror images for a ghost wall pass)."""
         n = x.shape[0]
+        xj = x if xj is None else xj
         dense = cfg.neighbour_format == "dense"
         if dense:
             i = jnp.arange(n, dtype=idx.dtype)[:, None]
@@ -70,14 +73,14 @@ class Pairs:
             i, j = idx[0], idx[1]
         mask = j < n
         if cfg.layout == "soa":
-            comps = [x[:, k] for k in range(cfg.dim)]
+            comps = [(x[:, k], xj[:, k]) for k in range(cfg.dim)]
             if dense:
-                dx = [c[:, None] - c[j] for c in comps]
+                dx = [c[:, None] - cj[j] for c, cj in comps]
             else:
-                dx = [c[i] - c[j] for c in comps]
+                dx = [c[i] - cj[j] for c, cj in comps]
         else:  # rows of (N, d)
             xi = x[:, None, :] if dense else x[i]
-            d = xi - x[j]
+            d = xi - xj[j]
             dx = [d[..., k] for k in range(cfg.dim)]
         dx = tuple(minimum_image(d, cfg.box[k], cfg.periodic[k]) for k, d in enumerate(dx))
         r2 = sum(d * d for d in dx)
@@ -85,6 +88,17 @@ class Pairs:
         # double where: no NaN in the gradient of sqrt at padding or coincident pairs
         r = jnp.where(ok, jnp.sqrt(jnp.where(ok, r2, 1.0)), 0.0)
         return cls(i, j, mask, dx, r2, r, n, dense)
+
+    @staticmethod
+    def self_index(n, cfg):
+        """A list pairing every particle with itself (its own ghost image)."""
+        a = jnp.arange(n, dtype=jnp.int32)
+        return a[:, None] if cfg.neighbour_format == "dense" else jnp.stack([a, a])
+
+    def masked(self, keep) -> "Pairs":
+        """The same pairs with only those where ``keep`` (per pair) holds."""
+        from dataclasses import replace
+        return replace(self, mask=self.mask & keep)
 
     def at_i(self, a):
         """Per-particle array gathered at the receiver i of every pair."""

@@ -3,7 +3,9 @@
 ``make_rhs(cfg)`` returns ``rhs(state, params, idx) -> (Rates, Aux)``.  One pass over
 the pairs computes W_ij and grad W_ij once; every term in ``cfg.effects`` adds its
 share inside ``jax.named_scope(term_name)`` (so a test can read from the jaxpr what was
-compiled), and each output field is summed onto particles once.
+compiled), and each output field is summed onto particles once.  Ghost walls add one
+pair pass per mirror image over the same list (scope ``ghost_walls``); extrapolated
+dummy walls one pre-pass (scope ``wall_extrapolation``).
 
 Terms (``TERMS``; the scene's ``[effects]`` names them):
 
@@ -15,6 +17,9 @@ Terms (``TERMS``; the scene's ``[effects]`` names them):
 ``energy``               energy equation (:mod:`jaxsph.energy`)
 ``continuity``           continuity density rate (:mod:`jaxsph.density`), added by the
                          scene when ``density = 'continuity'``
+``wall_repulsion``       Monaghan's repulsive wall force (:mod:`jaxsph.walls`), added
+                         by the scene for repulsive walls
+``shifting``             particle shifting (:mod:`jaxsph.shifting`)
 =======================  ==========================================================
 """
 from __future__ import annotations
@@ -25,10 +30,11 @@ from typing import Optional
 import jax
 import jax.numpy as jnp
 
-from . import body_force, density, energy, eos as eos_mod, kernels, pressure, viscosity
+from . import (body_force, density, energy, eos as eos_mod, kernels, pressure, shifting,
+               viscosity, walls)
 from .pairs import Pairs
 from .smoothing import pair_kernel, particle_h
-from .state import Config, Params, State
+from .state import FLUID, Config, Params, State
 from .terms import Context
 
 __all__ = ["TERMS", "Rates", "Aux", "make_rhs"]
@@ -40,7 +46,12 @@ TERMS = {
     "gravity": body_force.gravity,
     "energy": energy.energy,
     "continuity": density.continuity,
+    "wall_repulsion": walls.wall_repulsion,
+    "shifting": shifting.shifting,
 }
+
+#: Terms that act per particle (or only between real particles): not run on ghost images.
+PER_PARTICLE = frozenset({"gravity", "wall_repulsion"})
 
 
 def _pytree(cls):
@@ -52,11 +63,13 @@ def _pytree(cls):
 @_pytree
 @dataclass(frozen=True)
 class Rates:
-    """Time derivatives: dv/dt (N, d); d rho/dt and du/dt (N,) or None."""
+    """Time derivatives: dv/dt (N, d); d rho/dt and du/dt (N,) or None; and the
+    particle-shifting displacement of this step (N, d) or None."""
 
     dv: jax.Array
     drho: Optional[jax.Array] = None
     du: Optional[jax.Array] = None
+    shift: Optional[jax.Array] = None  # particle-shifting displacement (N, d) per step
 
 
 @_pytree
@@ -72,32 +85,24 @@ class Aux:
     mu_max: jax.Array
 
 
-def _density_and_kernel(pairs, state, params, cfg, kern):
-    """rho, h, W_ij, F_ij (+ F_i, F_j, Omega with grad-h) for this step."""
-    m, zero = state.m, jnp.zeros_like(state.m)
-    if cfg.grad_h:
-        h0 = state.h if state.h is not None else particle_h(m, state.rho, params, cfg)
-        h, rho, omega, w_i, f_i = density.solve_h_and_density(pairs, kern, m, h0, params, cfg)
-        # the kernel of j's own h seen from i: W(r_ij, h_j); symmetric uses average both
-        hj = pairs.at_j(h)
-        w_j = kern.w(pairs.r, hj, cfg.dim)
-        rs = jnp.where(pairs.r > 0, pairs.r, 1.0)
-        f_j = jnp.where(pairs.r > 0, kern.dw_dr(rs, hj, cfg.dim) / rs, 0.0)
-        return rho, h, 0.5 * (w_i + w_j), 0.5 * (f_i + f_j), f_i, f_j, omega
-    # h from the density at hand (lagged by one step for summation density), capped at
-    # the h_max the neighbour cut-off was built for (a fluid particle at the cap is flagged)
-    h = particle_h(m, state.rho, params, cfg)
-    if cfg.smoothing == "variable":
-        h = jnp.minimum(h, cfg.h_max)
+def _kernel(kern, pairs, h, cfg):
+    """Symmetrised W_ij, F_ij for a set of pairs (i's and j's h for variable h)."""
     hi = pairs.at_i(h) if cfg.smoothing == "variable" else h
     hj = pairs.at_j(h) if cfg.smoothing == "variable" else h
-    w, f = pair_kernel(kern, pairs.r, hi, hj, cfg)
-    if cfg.density in density.SUMMATIONS:
-        w_self = kern.w(zero, h, cfg.dim)
-        rho = density.SUMMATIONS[cfg.density](pairs, m, state.rho, w, w_self)
-    else:
-        rho = state.rho
-    return rho, h, w, f, None, None, None
+    return pair_kernel(kern, pairs.r, hi, hj, cfg)
+
+
+def _grad_h_kernel(pairs, state, params, cfg, kern):
+    """rho, h, W_ij, F_ij, F_i, F_j, Omega with grad-h terms (Price 2012)."""
+    m = state.m
+    h0 = state.h if state.h is not None else particle_h(m, state.rho, params, cfg)
+    h, rho, omega, w_i, f_i = density.solve_h_and_density(pairs, kern, m, h0, params, cfg)
+    # the kernel of j's own h seen from i: W(r_ij, h_j); symmetric uses average both
+    hj = pairs.at_j(h)
+    w_j = kern.w(pairs.r, hj, cfg.dim)
+    rs = jnp.where(pairs.r > 0, pairs.r, 1.0)
+    f_j = jnp.where(pairs.r > 0, kern.dw_dr(rs, hj, cfg.dim) / rs, 0.0)
+    return rho, h, 0.5 * (w_i + w_j), 0.5 * (f_i + f_j), f_i, f_j, omega
 
 
 def make_rhs(cfg: Config):
@@ -108,45 +113,109 @@ def make_rhs(cfg: Config):
     if unknown:
         raise KeyError(f"unknown effects {unknown}; known: {', '.join(TERMS)}")
     terms = [(name, TERMS[name]) for name in cfg.effects]
+    image_terms = [(n, t) for n, t in terms if n not in PER_PARTICLE]
+    rep = walls.repulsive_codes(cfg)
+    adami = bool(walls.codes(cfg, lambda m: m.type == "dummy" and "adami" in
+                             (m.pressure, m.velocity)))
+    fixed_rho = walls.codes(cfg, lambda m: m.type == "repulsive" or m.pressure == "adami")
+    imgs = walls.images(cfg)
+    if imgs and cfg.grad_h:
+        raise ValueError("ghost walls are not implemented with grad-h terms")
+    if adami and eos.density is None:
+        raise ValueError(f"extrapolated wall pressure needs an invertible EOS, not {cfg.eos!r}")
 
     def rhs(state: State, params: Params, idx) -> tuple[Rates, Aux]:
+        m = state.m
+        fluid = state.kind == FLUID
         with jax.named_scope("pairs"):
             pairs = Pairs.build(state.x, idx, cfg)
         with jax.named_scope("density"):
-            rho, h, w, f, f_i, f_j, omega = _density_and_kernel(pairs, state, params, cfg, kern)
+            f_i = f_j = omega = None
+            if cfg.grad_h:
+                rho, h, w, f, f_i, f_j, omega = _grad_h_kernel(pairs, state, params, cfg, kern)
+            else:
+                # h from the density at hand (lagged by one step for summation density),
+                # capped at the h_max the neighbour cut-off was built for (flagged)
+                h = particle_h(m, state.rho, params, cfg)
+                if cfg.smoothing == "variable":
+                    h = jnp.minimum(h, cfg.h_max)
+                w, f = _kernel(kern, pairs, h, cfg)
+            if rep:
+                # repulsive boundary particles take no part in the SPH sums
+                r_mask = walls.is_code(state.kind, rep)
+                sph = ~(pairs.at_i(r_mask) | pairs.at_j(r_mask))
+                w, f = jnp.where(sph, w, 0.0), jnp.where(sph, f, 0.0)
+            ghosts = []
+            if imgs:
+                with jax.named_scope("ghost_walls"):
+                    self_idx = Pairs.self_index(state.n, cfg)
+                    for image in imgs:
+                        xg, vg = walls.mirror(state.x, state.v, image, cfg.dim)
+                        for ix in (idx, self_idx):
+                            pg = Pairs.build(state.x, ix, cfg, xj=xg)
+                            pg = pg.masked(pg.at_i(fluid) & pg.at_j(fluid))
+                            wg, fg = _kernel(kern, pg, h, cfg)
+                            ghosts.append((pg, wg, fg, vg))
+            if cfg.density in density.SUMMATIONS and not cfg.grad_h:
+                zero = jnp.zeros_like(m)
+                w_self = kern.w(zero, h, cfg.dim)
+                extra = None
+                if ghosts:
+                    extra = (sum(pg.sum(pg.at_j(m) * wg) for pg, wg, _, _ in ghosts),
+                             sum(pg.sum(pg.at_j(m / state.rho) * wg) for pg, wg, _, _ in ghosts))
+                rho = density.SUMMATIONS[cfg.density](pairs, m, state.rho, w, w_self, extra)
+            elif not cfg.grad_h:
+                rho = state.rho
         with jax.named_scope("eos"):
             p = eos.pressure(rho, state.u, params)
+        v_visc = None
+        if adami:
+            with jax.named_scope("wall_extrapolation"):
+                rho, p, v_visc = walls.adami_fields(pairs, w, state, rho, p, params, cfg, eos)
+        with jax.named_scope("eos"):
             c = eos.sound_speed(rho, state.u, params)
-        ctx = Context(pairs=pairs, cfg=cfg, params=params, state=state, rho=rho, p=p, c=c,
-                      h=h, W=w, F=f, F_i=f_i, F_j=f_j, omega=omega)
-        cx = cv = crho = cu = None
-        accel = None
-        for name, term in terms:
-            with jax.named_scope(name):
-                out = term(ctx)
-            cx = _add(cx, out.x)
-            cv = _add(cv, out.v)
-            crho = _add(crho, out.rho)
-            cu = _add(cu, out.u)
-            accel = _add(accel, out.accel)
-        with jax.named_scope("reduce"):
-            comps = []
-            for k in range(cfg.dim):
-                q = None
-                if cx is not None:
-                    q = cx * pairs.dx[k]
-                if cv is not None:
-                    q = _add(q, cv * ctx.dv[k])
-                comps.append(pairs.sum(q) if q is not None else jnp.zeros_like(state.m))
-            dv = jnp.stack(comps, axis=1)
-            if accel is not None:
-                dv = dv + accel
-            drho = pairs.sum(crho) if crho is not None else None
-            du = pairs.sum(cu) if cu is not None else None
-        mu_max = (jnp.max(jnp.abs(ctx.shared["mu_ij"])) if "mu_ij" in ctx.shared
-                  else jnp.zeros((), state.m.dtype))
-        hp = h if cfg.smoothing == "variable" else jnp.full_like(state.m, h)
-        return Rates(dv, drho, du), Aux(rho, p, c, hp, mu_max)
+        common = dict(cfg=cfg, params=params, state=state, rho=rho, p=p, c=c, h=h,
+                      v_visc=v_visc)
+        passes = [(Context(pairs=pairs, W=w, F=f, F_i=f_i, F_j=f_j, omega=omega, **common),
+                   terms)]
+        for pg, wg, fg, vg in ghosts:
+            passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True, **common),
+                           image_terms))
+        dv = [jnp.zeros_like(m) for _ in range(cfg.dim)]
+        drho = du = accel = shift = None
+        mu_max = jnp.zeros((), m.dtype)
+        for ctx, tl in passes:
+            cx = cv = crho = cu = cs = None
+            for name, term in tl:
+                with jax.named_scope(name):
+                    out = term(ctx)
+                cx, cv = _add(cx, out.x), _add(cv, out.v)
+                crho, cu, cs = _add(crho, out.rho), _add(cu, out.u), _add(cs, out.shift)
+                accel = _add(accel, out.accel)
+            with jax.named_scope("reduce"):
+                pr = ctx.pairs
+                for k in range(cfg.dim):
+                    q = None if cx is None else cx * pr.dx[k]
+                    if cv is not None:
+                        q = _add(q, cv * ctx.dv_visc[k])
+                    if q is not None:
+                        dv[k] = dv[k] + pr.sum(q)
+                if cs is not None:
+                    s_k = jnp.stack([pr.sum(cs * pr.dx[k]) for k in range(cfg.dim)], 1)
+                    shift = _add(shift, s_k)
+                drho = _add(drho, None if crho is None else pr.sum(crho))
+                du = _add(du, None if cu is None else pr.sum(cu))
+            if "mu_ij" in ctx.shared:
+                mu_max = jnp.maximum(mu_max, jnp.max(jnp.abs(ctx.shared["mu_ij"])))
+        dv = jnp.stack(dv, axis=1)
+        if accel is not None:
+            dv = dv + accel
+        if drho is not None and fixed_rho:
+            drho = jnp.where(walls.is_code(state.kind, fixed_rho), 0.0, drho)
+        if shift is not None:
+            shift = shifting.displacement(shift, state, h, params, cfg)
+        hp = h if cfg.smoothing == "variable" else jnp.full_like(m, h)
+        return Rates(dv, drho, du, shift), Aux(rho, p, c, hp, mu_max)
 
     return rhs
 

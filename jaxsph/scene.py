@@ -9,12 +9,14 @@ allowed values.  The format is documented in the README; the sections are
 ``[scene]`` name, dim, dtype; ``[domain]`` lo, hi, periodic; ``[sph]`` kernel,
 smoothing, h_factor, symmetrisation, grad_h, density, pressure_gradient, integrator,
 skin, rebuild_every, neighbour_format; ``[eos]`` type and constants; ``[effects]``
-gravity, artificial_viscosity, physical_viscosity, energy; ``[[block]]`` particle
-blocks; ``[time]`` t_end, dt, cfl, output_every, allow_dt_above_limit; ``[output]`` file.
+gravity, artificial_viscosity, physical_viscosity, energy, shifting; ``[[block]]``
+particle blocks (fluid or wall: dummy or repulsive); ``[[ghost]]`` mirror walls;
+``[repulsion]`` the repulsive wall force's constants; ``[time]`` t_end, dt, cfl, output_every, allow_dt_above_limit; ``[output]`` file.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
 import math
 import tomllib
@@ -55,10 +57,16 @@ def _suggest(name, choices) -> str:
 INTEGRATOR_NAMES = ("euler", "leapfrog", "predictor_corrector")
 DENSITY_NAMES = ("summation", "normalised_summation", "continuity")
 PRESSURE_NAMES = ("over_rho_squared", "over_rho_product")
-EFFECT_NAMES = ("gravity", "artificial_viscosity", "physical_viscosity", "energy")
+EFFECT_NAMES = ("gravity", "artificial_viscosity", "physical_viscosity", "energy",
+                "shifting")
 KIND_NAMES = {"fluid": 0, "wall": 1}
-SECTIONS = ("scene", "domain", "sph", "eos", "effects", "block", "time", "output",
-            "resolved")  # [resolved]: written by jaxsph into output files, informative only
+SHAPES = ("box", "frame", "surface")
+SIDE_AXES = {1: {"left": (0, 0), "right": (0, 1)},
+             2: {"left": (0, 0), "right": (0, 1), "bottom": (1, 0), "top": (1, 1)},
+             3: {"left": (0, 0), "right": (0, 1), "front": (1, 0), "back": (1, 1),
+                 "bottom": (2, 0), "top": (2, 1)}}
+SECTIONS = ("scene", "domain", "sph", "eos", "effects", "block", "ghost", "repulsion",
+            "time", "output", "resolved")  # [resolved]: written by jaxsph into output files, informative only
 
 
 class _Table:
@@ -138,6 +146,9 @@ class Block:
     v: np.ndarray
     p: np.ndarray | None
     u: np.ndarray | None
+    model: Any = None  # walls.WallModel for wall blocks
+    no_go: list = field(default_factory=list)  # boxes (lo, hi) fluid may not enter
+    layers: int | None = None
 
 
 @dataclass
@@ -304,6 +315,7 @@ def _build(raw: dict, file: str) -> Scene:
     av = _effect_table(eff, "artificial_viscosity", file)
     pv = _effect_table(eff, "physical_viscosity", file)
     en = _effect_table(eff, "energy", file)
+    sh = _effect_table(eff, "shifting", file)
     eff.finish()
 
     # ---- particles
@@ -314,8 +326,9 @@ def _build(raw: dict, file: str) -> Scene:
         raise SceneError("no fluid block", file=file, key="block")
     if dx_ref is None:
         dx_ref = max(b.dx for b in fluid_blocks)  # coarsest spacing: every particle has neighbours
+    ghosts = _ghosts(raw.get("ghost", []), dim, lo, hi, periodic, file)
     x = np.concatenate([b.x for b in blocks])
-    _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file)
+    _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts)
 
     # ---- EOS constants
     prm = {}
@@ -351,6 +364,33 @@ def _build(raw: dict, file: str) -> Scene:
         pv.finish()
     if gravity is not None:
         prm["gravity"] = gravity
+    if sh is not None:
+        prm["shift_A"] = sh.get("A", float, 2.0, positive=True)
+        sh.finish()
+    repulsive = any(b.model is not None and b.model.type == "repulsive" for b in blocks) or \
+        any(g.repulsive for g in ghosts)
+    rep_t = _Table(raw.get("repulsion", {}), "repulsion", file)
+    powers = (12, 4)
+    if repulsive:
+        fl = np.concatenate([b.x for b in fluid_blocks])
+        g_h = (float(np.linalg.norm(gravity)) * float(np.ptp(fl[:, -1])) if gravity else 0.0)
+        D = rep_t.get("D", (float, str), "auto")
+        if D == "auto":
+            v0 = max(float(np.abs(b.v).max()) for b in fluid_blocks)
+            D = max(g_h, v0 * v0)
+            if not D > 0:
+                raise SceneError("D = 'auto' is g H or v_max^2, and both are zero here: "
+                                 "give a number", file=file, key="repulsion.D")
+        elif isinstance(D, str) or not D > 0:
+            raise SceneError(f"expected a positive number or 'auto', got {D!r}", file=file,
+                             key="repulsion.D")
+        prm["wall_D"] = D
+        prm["wall_r0"] = rep_t.get("r0", float, dx_ref, positive=True)
+        powers = (rep_t.get("p1", int, 12, positive=True), rep_t.get("p2", int, 4, positive=True))
+        if not powers[0] > powers[1]:
+            raise SceneError(f"p1 = {powers[0]} must exceed p2 = {powers[1]}", file=file,
+                             key="repulsion.p1")
+    rep_t.finish()
 
     effects = []
     if density == "continuity":
@@ -364,6 +404,10 @@ def _build(raw: dict, file: str) -> Scene:
         effects.append("gravity")
     if en is not None:
         effects.append("energy")
+    if repulsive:
+        effects.append("wall_repulsion")
+    if sh is not None:
+        effects.append("shifting")
 
     # ---- time
     tt = _Table(raw.get("time", {}), "time", file)
@@ -398,6 +442,16 @@ def _build(raw: dict, file: str) -> Scene:
         h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
     from .kernels import get as get_kernel
     kappa = get_kernel(kernel).kappa
+    for i, b in enumerate(blocks):
+        if (b.layers is not None and b.model.type == "dummy"
+                and b.layers * b.dx < kappa * h_max * (1 - 1e-9)):
+            need = math.ceil(kappa * h_max / b.dx - 1e-9)
+            raise SceneError(f"{b.layers} rows of dummy particles (depth {b.layers * b.dx:.4g}) "
+                             f"do not fill the kernel support kappa h = {kappa * h_max:.4g}: "
+                             f"use layers = {need}", file=file, key=f"block[{i}].layers")
+    if ghosts and grad_h:
+        raise SceneError("ghost walls are not implemented with grad-h terms", file=file,
+                         key="ghost")
     for a in range(dim):
         if periodic[a] and (hi[a] - lo[a]) < 2.0 * (kappa * h_max + skin_h * h_max):
             raise SceneError(
@@ -410,7 +464,7 @@ def _build(raw: dict, file: str) -> Scene:
                     h_max, kernel, tuple(effects), density, pgrad, eos_name, smoothing,
                     symm, grad_h, energy_form, integrator, skin_h * h_max, rebuild, nformat,
                     layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
-                    allow, output)
+                    allow, output, ghosts, powers)
 
 
 def _effect_table(eff, k, file):
@@ -494,7 +548,24 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     t = _Table(b, f"block[{i}]", file)
     name = t.get("name", str, f"block{i}")
     kind = KIND_NAMES[t.get("kind", str, "fluid", choices=tuple(KIND_NAMES))]
-    shape = t.get("shape", str, "box", choices=("box", "frame"))
+    shape = t.get("shape", str, "box", choices=SHAPES)
+    model = None
+    if kind != 0:
+        from .walls import WALL_PRESSURES, WALL_TYPES, WALL_VELOCITIES, WallModel
+        btype = t.get("boundary", str, "dummy", choices=WALL_TYPES)
+        wp = t.get("wall_pressure", str, "evolved", choices=WALL_PRESSURES)
+        wv = t.get("wall_velocity", str, "zero", choices=WALL_VELOCITIES)
+        if btype == "repulsive" and (wp != "evolved" or wv != "zero"):
+            raise t.err("boundary", "wall_pressure and wall_velocity are for dummy walls; "
+                        "repulsive boundary particles take no part in the SPH sums")
+        model = WallModel(btype, wp, wv)
+    else:
+        for k in ("boundary", "wall_pressure", "wall_velocity"):
+            if k in t.data:
+                raise t.err(k, "only wall blocks (kind = 'wall') have a boundary model")
+    if shape != "box" and kind == 0:
+        raise t.err("shape", f"shape {shape!r} is for wall blocks; fluid blocks are boxes")
+    no_go, layers = [], None
     dx = t.get("dx", float, positive=True)
     blo = t.vector("lo", dim)
     bhi = t.vector("hi", dim)
@@ -505,8 +576,38 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
         x = _lattice(blo, bhi, dx)
         if x is None:
             raise t.err("dx", f"the box {blo}..{bhi} is not a whole number of spacings dx = {dx}")
+        no_go = [(tuple(blo), tuple(bhi))] if kind != 0 else []
+    elif shape == "surface":  # particles on the sides of the box (repulsive wall lines)
+        sides = t.get("sides", list, ["left", "right", "bottom"])
+        names = list(SIDE_AXES[dim])
+        for sd in sides:
+            if sd not in names:
+                raise t.err("sides", f"unknown side {sd!r}{_suggest(sd, names)}")
+        pts = []
+        for sd in sides:
+            a, hi_side = SIDE_AXES[dim][sd]
+            axes = []
+            for b_ in range(dim):
+                if b_ == a:
+                    axes.append(np.array([bhi[a] if hi_side else blo[a]]))
+                else:
+                    n_ = int(round((bhi[b_] - blo[b_]) / dx))
+                    if n_ < 1 or abs(n_ * dx - (bhi[b_] - blo[b_])) > 1e-6 * dx:
+                        raise t.err("dx", f"the side {sd!r} is not a whole number of dx = {dx}")
+                    axes.append(blo[b_] + np.arange(n_ + 1) * dx)
+            g_ = np.meshgrid(*axes, indexing="ij")
+            pts.append(np.stack([c.ravel() for c in g_], axis=1))
+            box_lo = [-np.inf if (b_ == a and not hi_side) else
+                      (bhi[a] if b_ == a else blo[b_]) for b_ in range(dim)]
+            box_hi = [np.inf if (b_ == a and hi_side) else
+                      (blo[a] if b_ == a else bhi[b_]) for b_ in range(dim)]
+            no_go.append((tuple(box_lo), tuple(box_hi)))
+        x = np.concatenate(pts)
+        _, keep = np.unique(np.round(x / (1e-6 * dx)).astype(np.int64), axis=0, return_index=True)
+        x = x[np.sort(keep)]
     else:  # frame: `layers` rows of particles outside the box lo..hi on the given sides
         layers = t.get("layers", int, 3, positive=True)
+        shape_layers = layers
         sides = t.get("sides", list, ["left", "right", "bottom"])
         names = {1: ["left", "right"], 2: ["left", "right", "bottom", "top"],
                  3: ["left", "right", "front", "back", "bottom", "top"]}[dim]
@@ -539,6 +640,15 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
             if not sel_hi:
                 ok &= ~above
         x = x[keep & ok & ~inside]
+        for sd in sides:
+            a, hi_side = axis_of[sd]
+            box_lo = [(bhi[a] if hi_side else olo[a]) if b_ == a else
+                      (olo[b_] if any(axis_of[q] == (b_, 0) for q in sides) else blo[b_])
+                      for b_ in range(dim)]
+            box_hi = [(ohi[a] if hi_side else blo[a]) if b_ == a else
+                      (ohi[b_] if any(axis_of[q] == (b_, 1) for q in sides) else bhi[b_])
+                      for b_ in range(dim)]
+            no_go.append((tuple(box_lo), tuple(box_hi)))
     n = len(x)
     coords = {c: x[:, a] for a, c in enumerate("xyz"[:dim])}
     rho = _field(t, "density", coords, n, None, file, positive=True)
@@ -558,16 +668,68 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
         # Tait inverted for p = rho0 g (surface - y)
         pz = rho0 * g * np.maximum(surface - x[:, -1], 0.0)
         rho = rho0 * (1.0 + gam * pz / (rho0 * c0**2)) ** (1.0 / gam)
+    if rho is None and model is not None and model.type == "repulsive":
+        rho = np.ones(n)  # boundary particles take no part in the SPH sums
     if rho is None:
         raise t.err("density", "missing required key (a number, an expression, or "
                     "[block.hydrostatic])")
     if u is not None and p is not None:
         raise t.err("energy", "give either pressure or energy, not both")
-    return Block(name, kind, x, dx, rho, v, p, u)
+    if model is not None:
+        model = dataclasses.replace(model, name=name)
+    return Block(name, kind, x, dx, rho, v, p, u, model, no_go,
+                 shape_layers if shape == "frame" else None)
 
 
-def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file):
+def _ghosts(raw, dim, lo, hi, periodic, file):
+    """[[ghost]] tables -> walls.Ghost planes at the domain's sides (or ``at``)."""
+    from .walls import SLIPS, Ghost
+    if isinstance(raw, dict) or not isinstance(raw, list):
+        raise SceneError("write ghost walls as [[ghost]]", file=file, key="ghost")
+    out = []
+    for i, g in enumerate(raw):
+        t = _Table(g, f"ghost[{i}]", file)
+        names = list(SIDE_AXES[dim])
+        side = t.get("side", str, choices=tuple(names))
+        a, hi_side = SIDE_AXES[dim][side]
+        if periodic[a]:
+            raise t.err("side", f"axis {a} is periodic: a wall cannot stand across it")
+        at = t.get("at", float, hi[a] if hi_side else lo[a])
+        slip = t.get("slip", str, "no_slip", choices=SLIPS)
+        vel = t.vector("velocity", dim, [0.0] * dim)
+        if vel[a] != 0.0:
+            raise t.err("velocity", "a ghost wall moves only along itself (normal "
+                        "component must be 0)")
+        rep_ = t.get("repulsive", bool, False)
+        t.finish()
+        out.append(Ghost(a, float(at), -1 if hi_side else 1, slip,
+                         tuple(float(c) for c in vel), rep_, side))
+    return tuple(out)
+
+
+def _ghost_no_go(g, dim):
+    lo = [-np.inf] * dim
+    hi = [np.inf] * dim
+    if g.side > 0:
+        hi[g.axis] = g.at
+    else:
+        lo[g.axis] = g.at
+    return (tuple(lo), tuple(hi))
+
+
+def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts=()):
     lo_a, hi_a = np.array(lo), np.array(hi)
+    boxes = [bx for b in blocks for bx in b.no_go] + [_ghost_no_go(g, dim) for g in ghosts]
+    for i, b in enumerate(blocks):
+        if b.kind != 0:
+            continue
+        for blo_, bhi_ in boxes:
+            inside = np.all((b.x > np.array(blo_)) & (b.x < np.array(bhi_)), axis=1)
+            if inside.any():
+                k = int(np.flatnonzero(inside)[0])
+                raise SceneError(f"{int(inside.sum())} fluid particle(s) inside a wall, first "
+                                 f"at {np.array2string(b.x[k], precision=5)}", file=file,
+                                 key=f"block[{i}]")
     for i, b in enumerate(blocks):
         if b.kind != 0:
             continue
@@ -589,7 +751,8 @@ def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file):
 def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_max, kernel,
              effects, density, pgrad, eos_name, smoothing, symm, grad_h, energy_form,
              integrator, skin, rebuild, nformat, layout, newton, h_factor, prm, t_end,
-             t_frame, n_frames, dt_given, cfl, allow, output) -> Scene:
+             t_frame, n_frames, dt_given, cfl, allow, output, ghosts=(), powers=(12, 4)
+             ) -> Scene:
     """Build State/Params/Config (imports JAX), evaluate the time-step limits."""
     import jax
     if dtype == "float64":
@@ -606,8 +769,25 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     v = np.concatenate([b.v for b in blocks])
     rho = np.concatenate([b.rho for b in blocks])
     m = np.concatenate([b.rho * b.dx**dim for b in blocks])
-    kind = np.concatenate([np.full(len(b.x), b.kind, np.int32) for b in blocks])
+    # one kind code per distinct wall model: kind = 1 + index into cfg.walls
+    models, codes = [], []
+    for b in blocks:
+        if b.model is None:
+            codes.append(0)
+            continue
+        key = dataclasses.replace(b.model, name="")
+        found = [k for k, mo in enumerate(models) if dataclasses.replace(mo, name="") == key]
+        if found:
+            k = found[0]
+            models[k] = dataclasses.replace(models[k], name=models[k].name + "+" + b.model.name)
+        else:
+            models.append(b.model)
+            k = len(models) - 1
+        codes.append(k + 1)
+    kind = np.concatenate([np.full(len(b.x), c, np.int32) for b, c in zip(blocks, codes)])
     has_walls = bool(np.any(kind != 0))
+    no_go = tuple(bx for b in blocks for bx in b.no_go) + tuple(_ghost_no_go(g, dim)
+                                                              for g in ghosts)
     params = Params.create(dim, f, h_factor=h_factor, **prm)
     eos = eos_mod.get(eos_name)
     u = None
@@ -637,7 +817,8 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                  symmetrisation=symm, grad_h=grad_h, energy_form=energy_form,
                  integrator=integrator, skin=skin, rebuild_every=max(rebuild, 1),
                  neighbour_format=nformat, layout=layout, dtype=dtype,
-                 newton_iterations=newton, has_walls=has_walls)
+                 newton_iterations=newton, has_walls=has_walls, walls=tuple(models),
+                 ghosts=tuple(ghosts), no_go=no_go, repulsion_powers=tuple(powers))
     # time-step limits from the initial state
     import warnings
     with warnings.catch_warnings():

@@ -12,7 +12,8 @@
 
 Guard flags (a uint8 bit set carried through the scan; :data:`FLAGS`):
 neighbour overflow, non-finite values, skin exceeded within a block (a pair may have
-been missed), smoothing length beyond the cut-off's h_max.
+been missed), smoothing length beyond the cut-off's h_max, a fluid particle inside a
+wall (a crossing: the run stops; it is never clipped).
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import integrators, neighbours
+from . import integrators, neighbours, walls
 from .integrators import Carry
 from .pairs import displacement_fn
 from .rhs import make_rhs
@@ -36,10 +37,11 @@ from .state import Config, Params, State
 __all__ = ["FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
            "Simulation", "describe_flags"]
 
-OVERFLOW, NONFINITE, SKIN, H_RANGE = 1, 2, 4, 8
+OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING = 1, 2, 4, 8, 16
 FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
          SKIN: "particle moved more than half the skin within a block",
-         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)"}
+         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)",
+         CROSSING: "fluid particle crossed a wall"}
 
 
 def describe_flags(flags: int) -> str:
@@ -60,6 +62,9 @@ def _state_flags(state: State, cfg: Config):
     if state.u is not None:
         bad = bad | ~jnp.all(jnp.isfinite(state.u))
     flags = jnp.where(bad, NONFINITE, 0).astype(jnp.uint8)
+    if cfg.no_go:
+        crossed = jnp.any(walls.crossing_mask(state.x, state.kind, cfg))
+        flags = flags | jnp.where(crossed, CROSSING, 0).astype(jnp.uint8)
     if state.h is not None:
         over = jnp.any((state.kind == 0) & (state.h >= cfg.h_max * (1.0 - 1e-6)))
         flags = flags | jnp.where(over, H_RANGE, 0).astype(jnp.uint8)
@@ -181,6 +186,7 @@ class RunStats:
     steps: int = 0
     reallocations: int = 0
     capacity: int = 0
+    crossings: int = 0  # fluid particles found inside a wall (the run stops at the first)
 
 
 class Simulation:
@@ -301,6 +307,10 @@ class Simulation:
         if state.h is not None:
             bad |= (np.asarray(state.kind) == 0) & (
                 np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))
+        if flags & CROSSING:
+            crossed = np.asarray(walls.crossing_mask(state.x, state.kind, self.cfg))
+            self.stats.crossings = int(crossed.sum())
+            bad |= crossed
         idx = np.flatnonzero(bad)[:10]
         pos = np.asarray(state.x)[idx]
         t = self.t0 + (first_bad - self.step0) * dt

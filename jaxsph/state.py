@@ -16,7 +16,8 @@ import jax.numpy as jnp
 
 __all__ = ["State", "Params", "Config", "FLUID", "WALL", "replace"]
 
-#: ``State.kind`` codes.  0 is fluid; wall particles (next issue) are fixed in space.
+#: ``State.kind`` codes.  0 is fluid; k >= 1 is a wall particle of ``Config.walls[k-1]``
+#: (fixed in space; its velocity is the wall's prescribed velocity).
 FLUID = 0
 WALL = 1
 
@@ -74,6 +75,8 @@ class Params:
       gravity: body-force acceleration, shape (d,).
       gas_rt_m: R_u T / M of the relative ideal-gas EOS [m^2/s^2].
       dt: time step [s].
+      wall_D, wall_r0: strength [m^2/s^2] and range [m] of Monaghan's repulsive wall force.
+      shift_A: the constant A of particle shifting, D = A h |v| dt (Lind et al. 2012).
     """
 
     h_factor: jax.Array
@@ -87,11 +90,15 @@ class Params:
     gravity: jax.Array
     gas_rt_m: jax.Array
     dt: jax.Array
+    wall_D: jax.Array
+    wall_r0: jax.Array
+    shift_A: jax.Array
 
     @classmethod
     def create(cls, dim: int, dtype=jnp.float32, **values) -> "Params":
         defaults = dict(h_factor=1.3, alpha=1.0, beta=1.0, phi_factor=0.1, c0=1.0, rho0=1.0,
-                        gamma=7.0, mu=0.0, gravity=[0.0] * dim, gas_rt_m=1.0, dt=1e-4)
+                        gamma=7.0, mu=0.0, gravity=[0.0] * dim, gas_rt_m=1.0, dt=1e-4,
+                        wall_D=0.0, wall_r0=0.0, shift_A=2.0)
         unknown = set(values) - set(defaults)
         if unknown:
             raise TypeError(f"unknown parameters {sorted(unknown)}; known: {sorted(defaults)}")
@@ -128,6 +135,12 @@ class Config:
       layout: 'soa' (gather coordinates per component) or 'aos' (rows of (N, d)).
       dtype: 'float32' or 'float64'.
       newton_iterations: Newton steps for h_i <-> rho_i with grad-h terms.
+      has_walls: some particle is not fluid.
+      walls: one :class:`jaxsph.walls.WallModel` per wall kind (``kind == 1 + index``);
+        empty means every wall particle is an evolved dummy particle.
+      ghosts: planar mirror walls (:class:`jaxsph.walls.Ghost`).
+      no_go: axis-aligned boxes ((lo...), (hi...)) no fluid particle may enter (walls).
+      repulsion_powers: (p1, p2) of the repulsive wall force.
     """
 
     dim: int
@@ -153,6 +166,10 @@ class Config:
     dtype: str = "float32"
     newton_iterations: int = 2
     has_walls: bool = False
+    walls: tuple = ()
+    ghosts: tuple = ()
+    no_go: tuple = ()
+    repulsion_powers: tuple = (12, 4)
 
     @property
     def box(self) -> tuple:

@@ -6,10 +6,12 @@ per-particle fields (m, rho, p, c, u, h, Omega, v) and parameters.  A term retur
 share of the rates, per pair (summed onto i once for all terms) or per particle:
 
 * ``x``:  coefficient of x_ij in dv_i/dt   (pressure, artificial viscosity, walls)
-* ``v``:  coefficient of v_ij in dv_i/dt   (physical viscosity)
+* ``v``:  coefficient of v_ij in dv_i/dt   (physical viscosity; v_ij uses the wall
+  velocities the wall model extrapolates, :attr:`Context.dv_visc`)
 * ``rho``: per-pair share of d rho_i/dt    (continuity)
 * ``u``:  per-pair share of du_i/dt        (energy)
 * ``accel``: per-particle acceleration, shape (N, d)  (body forces)
+* ``shift``: coefficient of x_ij in the concentration gradient grad C_i (shifting)
 
 Fields a term does not touch stay ``None``, so nothing is computed for them.
 """
@@ -31,18 +33,24 @@ class Contribution:
     rho: Optional[jax.Array] = None
     u: Optional[jax.Array] = None
     accel: Optional[jax.Array] = None
+    shift: Optional[jax.Array] = None
 
 
 class Context:
     """Everything a term may read; pair gathers are made once and cached."""
 
     def __init__(self, *, pairs, cfg, params, state, rho, p, c, h, W, F,
-                 F_i=None, F_j=None, omega=None):
+                 F_i=None, F_j=None, omega=None, v_j=None, v_visc=None, image=False):
         self.pairs, self.cfg, self.params, self.state = pairs, cfg, params, state
         self.m, self.rho, self.p, self.c, self.h = state.m, rho, p, c, h
         self.u = state.u
         self.W, self.F, self.F_i, self.F_j, self.omega = W, F, F_i, F_j, omega
         self.v = tuple(state.v[:, k] for k in range(cfg.dim))
+        # senders' velocities: the mirrored ones in a ghost pass; the extrapolated wall
+        # velocities (Adami et al. 2012) in the viscous term
+        self.v_j = self.v if v_j is None else tuple(v_j[:, k] for k in range(cfg.dim))
+        self._v_visc = v_visc
+        self.image = image  # True in a ghost-image pass
         self._cache: dict[tuple, Any] = {}
         self.shared: dict[str, Any] = {}
 
@@ -63,7 +71,16 @@ class Context:
     @cached_property
     def dv(self):
         """v_ij = v_i - v_j per component."""
-        return tuple(self.pairs.at_i(a) - self.pairs.at_j(a) for a in self.v)
+        return tuple(self.pairs.at_i(a) - self.pairs.at_j(b) for a, b in zip(self.v, self.v_j))
+
+    @cached_property
+    def dv_visc(self):
+        """v_ij for the viscous term (extrapolated wall velocities where modelled)."""
+        if self._v_visc is None:
+            return self.dv
+        vv = tuple(self._v_visc[:, k] for k in range(self.cfg.dim))
+        vj = vv if self.v_j is self.v else self.v_j
+        return tuple(self.pairs.at_i(a) - self.pairs.at_j(b) for a, b in zip(self.v, vj))
 
     @cached_property
     def vr(self):

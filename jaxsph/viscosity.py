@@ -38,7 +38,7 @@ def monaghan_pi(ctx):
     cij = 0.5 * (ctx.i("c") + ctx.j("c"))
     rhoij = 0.5 * (ctx.i("rho") + ctx.j("rho"))
     pi = jnp.where(vr < 0, (-prm.alpha * cij * mu + prm.beta * mu * mu) / rhoij, 0.0)
-    ctx.shared["Pi"], ctx.shared["mu_ij"] = pi, jnp.where(vr < 0, mu, 0.0)
+    ctx.shared["Pi"], ctx.shared["mu_ij"] = pi, jnp.where((vr < 0) & ctx.pairs.mask, mu, 0.0)
     return pi, ctx.shared["mu_ij"]
 
 

@@ -1,0 +1,220 @@
+"""Walls: dummy particles, repulsive boundary particles and ghost (mirror) images.
+
+Three boundary treatments, chosen per wall in the scene file (Sobieski 2024,
+'Warunki brzegowe'; symbols: ``x_ij = x_i - x_j``, ``W_ij``, ``p`` pressure, ``rho``
+density, ``g`` gravity, ``v_w`` the wall's prescribed velocity):
+
+* **dummy** (quasi-fluid) particles: fixed rows that fill the kernel support and carry
+  the same fields as the fluid, so a fluid particle near the wall sees a full support.
+  Their pressure is either
+
+  - ``'evolved'``: their density follows the same density equation as the fluid (the
+    notes' version; Dalrymple & Knio 2001), or
+  - ``'adami'``: extrapolated from the fluid each step (Adami, Hu & Adams 2012,
+    J. Comput. Phys. 231, eq. 27), a_w = 0 for a wall at rest::
+
+        p_w = [sum_f p_f W_wf + (g - a_w) . sum_f rho_f x_wf W_wf] / sum_f W_wf,
+        rho_w = EOS^-1(p_w);
+
+  and their velocity in the viscous term either ``'zero'`` (the wall's own, prescribed
+  velocity: the notes' version, a slip of order dx at the wall) or ``'adami'`` (no-slip
+  that holds: ``v_w* = 2 v_w - sum_f v_f W_wf / sum_f W_wf``, Adami et al. 2012 eq. 22).
+
+* **repulsive** boundary particles on the wall line (Monaghan 1994, J. Comput. Phys.
+  110, sec. 5): a fluid particle i within r0 of boundary particle j feels::
+
+        dv_i/dt += D [(r0/r_ij)^p1 - (r0/r_ij)^p2] x_ij / r_ij^2,   r_ij <= r0,
+
+  p1 = 12, p2 = 4, D ~ v_max^2 or g H (``Params.wall_D``, ``Params.wall_r0``).  The
+  boundary particles take no part in the SPH sums.
+
+* **ghost** (mirror) images across a planar wall: every fluid particle j has an image
+  j' = M x_j across the plane (and across two or three planes at a corner), with the same
+  m, rho, p, u and the velocity 2 v_w - v_j (no-slip) or only its normal component
+  reversed (free-slip).  For fluid particles i and j on the fluid side,
+  |x_i - M x_j| >= |x_i - x_j|, so every image within the support of i is the image of a
+  neighbour already in i's list: an image pass reuses the neighbour list (plus i's own
+  image), costs one more pair pass per image, and needs no extra particles.  Ghosts may
+  be combined with the plane's repulsive force (``repulsive = true``).
+
+No fluid particle may cross a wall: each wall contributes axis-aligned no-go boxes
+(:attr:`Config.no_go`), and a fluid particle inside one raises the ``CROSSING`` guard.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, replace
+
+import jax.numpy as jnp
+import numpy as np
+
+from .state import FLUID
+from .terms import Contribution
+
+__all__ = ["WallModel", "Ghost", "WALL_TYPES", "model_of", "codes", "is_code",
+           "adami_fields", "images", "mirror", "wall_repulsion", "crossing_mask"]
+
+WALL_TYPES = ("dummy", "repulsive")
+WALL_PRESSURES = ("evolved", "adami")
+WALL_VELOCITIES = ("zero", "adami")
+SLIPS = ("no_slip", "free_slip")
+
+
+@dataclass(frozen=True)
+class WallModel:
+    """How one wall block's particles act (static).  ``State.kind == 1 + index``."""
+
+    type: str = "dummy"
+    pressure: str = "evolved"
+    velocity: str = "zero"
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class Ghost:
+    """A planar mirror wall x[axis] = at; the fluid lies on the side ``side`` (+1: above)."""
+
+    axis: int
+    at: float
+    side: int
+    slip: str = "no_slip"
+    velocity: tuple = ()
+    repulsive: bool = False
+    name: str = ""
+
+
+DEFAULT_MODEL = WallModel()
+
+
+def model_of(cfg, code: int) -> WallModel:
+    """The model of the particles with ``kind == code`` (>= 1)."""
+    if not cfg.walls:
+        return DEFAULT_MODEL
+    return cfg.walls[code - 1]
+
+
+def codes(cfg, pred) -> tuple:
+    """Kind codes whose wall model satisfies ``pred(model)``."""
+    if not cfg.walls:
+        return (1,) if cfg.has_walls and pred(DEFAULT_MODEL) else ()
+    return tuple(k + 1 for k, m in enumerate(cfg.walls) if pred(m))
+
+
+def is_code(kind, cs):
+    """kind in cs, elementwise (cs a static tuple)."""
+    out = jnp.zeros(kind.shape, bool)
+    for c in cs:
+        out = out | (kind == c)
+    return out
+
+
+def repulsive_codes(cfg):
+    return codes(cfg, lambda m: m.type == "repulsive")
+
+
+# ---------------------------------------------------------------------------- dummy
+def adami_fields(pairs, W, state, rho, p, params, cfg, eos):
+    """Extrapolated wall pressure, density and viscous velocity (Adami et al. 2012).
+
+    Returns (rho, p, v_visc): ``rho`` and ``p`` with the 'adami'-pressure wall entries
+    replaced, ``v_visc`` (N, d) the velocity the viscous term uses (fluid: v; walls
+    with 'adami' velocity: 2 v_w - v~; other walls: v_w).
+    """
+    fluid_j = pairs.at_j(state.kind == FLUID)
+    wf = jnp.where(fluid_j, W, 0.0)
+    den = pairs.sum(wf)
+    has = den > 0
+    safe = jnp.where(has, den, 1.0)
+    v = state.v
+    pc = codes(cfg, lambda m: m.type == "dummy" and m.pressure == "adami")
+    if pc:
+        g_dot_x = sum(params.gravity[k] * pairs.dx[k] for k in range(cfg.dim))
+        num = pairs.sum(wf * (pairs.at_j(p) + pairs.at_j(rho) * g_dot_x))
+        pw = jnp.where(has, num / safe, 0.0)
+        sel = is_code(state.kind, pc)
+        p = jnp.where(sel, pw, p)
+        rho = jnp.where(sel, eos.density(pw, state.u, params), rho)
+    vc = codes(cfg, lambda m: m.type == "dummy" and m.velocity == "adami")
+    if vc:
+        vt = jnp.stack([pairs.sum(wf * pairs.at_j(v[:, k])) for k in range(cfg.dim)], 1)
+        vt = jnp.where(has[:, None], vt / safe[:, None], v)
+        sel = is_code(state.kind, vc)[:, None]
+        v = jnp.where(sel, 2.0 * state.v - vt, v)
+    return rho, p, v
+
+
+# ---------------------------------------------------------------------------- ghosts
+def images(cfg) -> tuple:
+    """Every combination of at most one ghost wall per axis (the corner images too)."""
+    per_axis = {}
+    for g in cfg.ghosts:
+        per_axis.setdefault(g.axis, []).append(g)
+    axes = sorted(per_axis)
+    out = []
+    for combo in itertools.product(*[[None] + per_axis[a] for a in axes]):
+        chosen = tuple(g for g in combo if g is not None)
+        if chosen:
+            out.append(chosen)
+    return tuple(out)
+
+
+def mirror(x, v, image, dim):
+    """Positions and velocities of the images of all particles across ``image``'s planes.
+
+    No-slip: v' = 2 v_w - v; free-slip: v'_n = 2 v_w,n - v_n, tangential unchanged.
+    """
+    x = [x[:, k] for k in range(dim)]
+    v = [v[:, k] for k in range(dim)]
+    for g in image:
+        x[g.axis] = 2.0 * g.at - x[g.axis]
+        vw = g.velocity or (0.0,) * dim
+        if g.slip == "no_slip":
+            v = [2.0 * vw[k] - v[k] for k in range(dim)]
+        else:
+            v[g.axis] = 2.0 * vw[g.axis] - v[g.axis]
+    return jnp.stack(x, 1), jnp.stack(v, 1)
+
+
+# ------------------------------------------------------------------------- repulsion
+def wall_repulsion(ctx) -> Contribution:
+    """Monaghan's wall force from repulsive boundary particles and repulsive ghost planes."""
+    cfg, prm = ctx.cfg, ctx.params
+    p1, p2 = cfg.repulsion_powers
+    D, r0 = prm.wall_D, prm.wall_r0
+    fluid = ctx.state.kind == FLUID
+    x = None
+    rc = repulsive_codes(cfg)
+    if rc:
+        pairs = ctx.pairs
+        rep_j = pairs.at_j(is_code(ctx.state.kind, rc)) & pairs.at_i(fluid)
+        r = pairs.r
+        near = rep_j & (r > 0) & (r < r0)
+        q = r0 / jnp.where(near, r, 1.0)
+        x = jnp.where(near, D * (q**p1 - q**p2) / jnp.where(near, pairs.r2, 1.0), 0.0)
+    accel = None
+    planes = [g for g in cfg.ghosts if g.repulsive]
+    if planes:
+        cols = [jnp.zeros_like(ctx.m) for _ in range(cfg.dim)]
+        for g in planes:
+            d = g.side * (ctx.state.x[:, g.axis] - g.at)
+            near = fluid & (d > 0) & (d < r0)
+            q = r0 / jnp.where(near, d, 1.0)
+            f = jnp.where(near, D * (q**p1 - q**p2) / jnp.where(near, d, 1.0), 0.0)
+            cols[g.axis] = cols[g.axis] + g.side * f
+        accel = jnp.stack(cols, 1)
+    return Contribution(x=x, accel=accel)
+
+
+# -------------------------------------------------------------------------- crossings
+def crossing_mask(x, kind, cfg):
+    """Fluid particles strictly inside a wall's no-go box (a crossing), shape (N,)."""
+    out = jnp.zeros(kind.shape, bool)
+    for lo, hi in cfg.no_go:
+        inside = jnp.ones(kind.shape, bool)
+        for k in range(cfg.dim):
+            if lo[k] > -np.inf:
+                inside = inside & (x[:, k] > lo[k])
+            if hi[k] < np.inf:
+                inside = inside & (x[:, k] < hi[k])
+        out = out | inside
+    return out & (kind == FLUID)
