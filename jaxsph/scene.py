@@ -149,6 +149,7 @@ class Block:
     model: Any = None  # walls.WallModel for wall blocks
     no_go: list = field(default_factory=list)  # boxes (lo, hi) fluid may not enter
     layers: int | None = None
+    hydrostatic: tuple | None = None  # (surface, g, rho0, c0, gamma); None: from [eos]
 
 
 @dataclass
@@ -343,6 +344,9 @@ def _build(raw: dict, file: str) -> Scene:
         raise SceneError(f"must be positive, got {c0}", file=file, key="eos.c0")
     prm["c0"] = c0
     eos_t.finish()
+    for i, b in enumerate(blocks):
+        if b.hydrostatic is not None:
+            _hydrostatic(b, i, eos_name, prm, file)
     if needs_u and en is None:
         raise SceneError(f"EOS {eos_name!r} needs the internal energy: add "
                          f"[effects.energy] (form = 'asymmetric' or 'symmetric')",
@@ -489,7 +493,9 @@ def _sound_speed(spec, gravity, blocks, file):
             raise SceneError("rule 'depth' needs [effects] gravity", file=file, key="eos.c0")
         g = float(np.linalg.norm(gravity))
         ys = np.concatenate([b.x[:, -1] for b in fluid])
-        depth = t.get("depth", float, float(ys.max() - ys.min()), positive=True)
+        # the column's height: particle centres span depth - dx
+        dxs = min(b.dx for b in fluid)
+        depth = t.get("depth", float, float(ys.max() - ys.min()) + dxs, positive=True)
         t.finish()
         return sound_speed_rule("depth", g=g, depth=depth, factor=factor)
     vmax = t.get("v_max", float, float(max(np.abs(b.v).max() for b in fluid)), nonneg=True)
@@ -661,13 +667,12 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
         ht = _Table(hydro, f"block[{i}].hydrostatic", file)
         surface = ht.get("surface", float)
         g = ht.get("g", float, positive=True)
-        rho0 = ht.get("rho0", float, positive=True)
-        c0 = ht.get("c0", float, positive=True)
-        gam = ht.get("gamma", float, 7.0, positive=True)
+        rho0 = ht.get("rho0", float, None, positive=True)
+        c0 = ht.get("c0", float, None, positive=True)
+        gam = ht.get("gamma", float, None, positive=True)
         ht.finish()
-        # Tait inverted for p = rho0 g (surface - y)
-        pz = rho0 * g * np.maximum(surface - x[:, -1], 0.0)
-        rho = rho0 * (1.0 + gam * pz / (rho0 * c0**2)) ** (1.0 / gam)
+        hydro = (surface, g, rho0, c0, gam)
+        rho = np.full(len(x), np.nan)  # filled in by _hydrostatic once the EOS is known
     if rho is None and model is not None and model.type == "repulsive":
         rho = np.ones(n)  # boundary particles take no part in the SPH sums
     if rho is None:
@@ -678,7 +683,21 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     if model is not None:
         model = dataclasses.replace(model, name=name)
     return Block(name, kind, x, dx, rho, v, p, u, model, no_go,
-                 shape_layers if shape == "frame" else None)
+                 shape_layers if shape == "frame" else None, hydro)
+
+
+def _hydrostatic(b, i, eos_name, prm, file):
+    """rho of a block in hydrostatic balance: the EOS inverted for p = rho0 g (surface - y)
+    (Tait; rho0, c0 and gamma default to the scene's [eos])."""
+    if eos_name != "tait":
+        raise SceneError("a hydrostatic block needs the Tait EOS", file=file,
+                         key=f"block[{i}].hydrostatic")
+    surface, g, rho0, c0, gam = b.hydrostatic
+    rho0 = prm["rho0"] if rho0 is None else rho0
+    c0 = prm["c0"] if c0 is None else c0
+    gam = prm["gamma"] if gam is None else gam
+    pz = rho0 * g * np.maximum(surface - b.x[:, -1], 0.0)
+    b.rho = rho0 * (1.0 + gam * pz / (rho0 * c0**2)) ** (1.0 / gam)
 
 
 def _ghosts(raw, dim, lo, hi, periodic, file):

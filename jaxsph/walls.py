@@ -130,8 +130,8 @@ def adami_fields(pairs, W, state, rho, p, params, cfg, eos):
     if pc:
         g_dot_x = sum(params.gravity[k] * pairs.dx[k] for k in range(cfg.dim))
         num = pairs.sum(wf * (pairs.at_j(p) + pairs.at_j(rho) * g_dot_x))
-        pw = jnp.where(has, num / safe, 0.0)
-        sel = is_code(state.kind, pc)
+        pw = num / safe
+        sel = is_code(state.kind, pc) & has  # a wall particle with no fluid near keeps its own
         p = jnp.where(sel, pw, p)
         rho = jnp.where(sel, eos.density(pw, state.u, params), rho)
     vc = codes(cfg, lambda m: m.type == "dummy" and m.velocity == "adami")
