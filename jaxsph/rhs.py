@@ -155,14 +155,14 @@ def make_rhs(cfg: Config):
                             pg = Pairs.build(state.x, ix, cfg, xj=xg)
                             pg = pg.masked(pg.at_i(fluid) & pg.at_j(fluid))
                             wg, fg = _kernel(kern, pg, h, cfg)
-                            ghosts.append((pg, wg, fg, vg))
+                            ghosts.append((pg, wg, fg, vg, xg))
             if cfg.density in density.SUMMATIONS and not cfg.grad_h:
                 zero = jnp.zeros_like(m)
                 w_self = kern.w(zero, h, cfg.dim)
                 extra = None
                 if ghosts:
-                    extra = (sum(pg.sum(pg.at_j(m) * wg) for pg, wg, _, _ in ghosts),
-                             sum(pg.sum(pg.at_j(m / state.rho) * wg) for pg, wg, _, _ in ghosts))
+                    extra = (sum(g[0].sum(g[0].at_j(m) * g[1]) for g in ghosts),
+                             sum(g[0].sum(g[0].at_j(m / state.rho) * g[1]) for g in ghosts))
                 rho = density.SUMMATIONS[cfg.density](pairs, m, state.rho, w, w_self, extra)
             elif not cfg.grad_h:
                 rho = state.rho
@@ -178,9 +178,14 @@ def make_rhs(cfg: Config):
                       v_visc=v_visc)
         passes = [(Context(pairs=pairs, W=w, F=f, F_i=f_i, F_j=f_j, omega=omega, **common),
                    terms)]
-        for pg, wg, fg, vg in ghosts:
-            passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True, **common),
-                           image_terms))
+        for pg, wg, fg, vg, xg in ghosts:
+            jf = None
+            if "gravity" in cfg.effects:
+                # hydrostatic image pressure: p_j' = p_j + rho_j g . (x_j' - x_j)
+                gx = sum(params.gravity[k] * (xg[:, k] - state.x[:, k]) for k in range(cfg.dim))
+                jf = {"p": p + rho * gx}
+            passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True, j_fields=jf,
+                                   **common), image_terms))
         dv = [jnp.zeros_like(m) for _ in range(cfg.dim)]
         drho = du = accel = shift = None
         mu_max = jnp.zeros((), m.dtype)

@@ -40,7 +40,8 @@ class Context:
     """Everything a term may read; pair gathers are made once and cached."""
 
     def __init__(self, *, pairs, cfg, params, state, rho, p, c, h, W, F,
-                 F_i=None, F_j=None, omega=None, v_j=None, v_visc=None, image=False):
+                 F_i=None, F_j=None, omega=None, v_j=None, v_visc=None, image=False,
+                 j_fields=None):
         self.pairs, self.cfg, self.params, self.state = pairs, cfg, params, state
         self.m, self.rho, self.p, self.c, self.h = state.m, rho, p, c, h
         self.u = state.u
@@ -51,6 +52,7 @@ class Context:
         self.v_j = self.v if v_j is None else tuple(v_j[:, k] for k in range(cfg.dim))
         self._v_visc = v_visc
         self.image = image  # True in a ghost-image pass
+        self._j_fields = j_fields or {}  # per-particle fields that differ at the sender j
         self._cache: dict[tuple, Any] = {}
         self.shared: dict[str, Any] = {}
 
@@ -65,7 +67,8 @@ class Context:
         """Per-particle field ``name`` gathered at j."""
         key = ("j", name)
         if key not in self._cache:
-            self._cache[key] = self.pairs.at_j(getattr(self, name))
+            a = self._j_fields[name] if name in self._j_fields else getattr(self, name)
+            self._cache[key] = self.pairs.at_j(a)
         return self._cache[key]
 
     @cached_property

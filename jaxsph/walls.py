@@ -30,8 +30,10 @@ density, ``g`` gravity, ``v_w`` the wall's prescribed velocity):
 
 * **ghost** (mirror) images across a planar wall: every fluid particle j has an image
   j' = M x_j across the plane (and across two or three planes at a corner), with the same
-  m, rho, p, u and the velocity 2 v_w - v_j (no-slip) or only its normal component
-  reversed (free-slip).  For fluid particles i and j on the fluid side,
+  m, rho, u, the velocity 2 v_w - v_j (no-slip) or only its normal component reversed
+  (free-slip), and under gravity the hydrostatic pressure p_j' = p_j + rho_j g.(x_j' - x_j)
+  (without it the bottom row sinks through a floor of images: measured on the
+  hydrostatic tank, a particle crossed at t = 0.71 s).  For fluid particles i and j on the fluid side,
   |x_i - M x_j| >= |x_i - x_j|, so every image within the support of i is the image of a
   neighbour already in i's list: an image pass reuses the neighbour list (plus i's own
   image), costs one more pair pass per image, and needs no extra particles.  Ghosts may
