@@ -9,6 +9,15 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
   denominator, which would make the ratio equal rho_i identically; rho_j (the density
   of the previous step) is the published form.
 * ``continuity``:           d rho_i/dt = sum_j m_j v_ij . grad_i W_ij   (Monaghan 1992, 2.10)
+* ``density_diffusion`` (delta-SPH; Molteni & Colagrossi 2009, Comput. Phys. Commun.
+  180, eq. 8), added to the continuity equation, delta = ``Params.delta`` (0.1):
+
+      d rho_i/dt += 2 delta h c0 sum_j (rho_j - rho_i) x_ji . grad_i W_ij / r_ij^2 V_j
+                  = 2 delta h c0 sum_j (rho_i - rho_j) F_ij m_j / rho_j.
+
+  It damps the high-frequency pressure noise of weakly-compressible SPH.  Without the
+  correction of Antuono et al. 2012 it also diffuses a hydrostatic density gradient, so
+  it is meant for flows without gravity.
 """
 from __future__ import annotations
 
@@ -17,7 +26,7 @@ import jax.numpy as jnp
 from .smoothing import own_kernel
 from .terms import Contribution
 
-__all__ = ["summation", "normalised_summation", "continuity", "SUMMATIONS",
+__all__ = ["summation", "normalised_summation", "continuity", "diffusion", "SUMMATIONS",
            "solve_h_and_density"]
 
 
@@ -40,6 +49,11 @@ SUMMATIONS = {"summation": summation, "normalised_summation": normalised_summati
 
 def continuity(ctx) -> Contribution:
     return Contribution(rho=ctx.j("m") * ctx.F * ctx.vr)
+
+
+def diffusion(ctx) -> Contribution:
+    coef = 2.0 * ctx.params.delta * ctx.h_mean * ctx.params.c0
+    return Contribution(rho=coef * (ctx.i("rho") - ctx.j("rho")) * ctx.F * ctx.j("m") / ctx.j("rho"))
 
 
 def solve_h_and_density(pairs, kern, m, h0, params, cfg):

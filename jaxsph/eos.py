@@ -9,8 +9,10 @@ constant term (``Params.gas_rt_m``).  Equations from the lecture notes (Sobieski
   c^2 = R_u T / M.
 * ``gamma_law``:  p = (gamma - 1) rho u           (needs the energy equation);
   c = sqrt(gamma p / rho) = sqrt(gamma (gamma - 1) u).
-* ``tait``:       p = B [(rho/rho0)^gamma - 1],  B = c0^2 rho0 / gamma  (Monaghan 1994,
-  after Batchelor 1967; gamma = 7 for water); c = c0 (rho/rho0)^((gamma-1)/2).
+* ``tait``:       p = B [(rho/rho0)^gamma - 1] + p_b,  B = c0^2 rho0 / gamma  (Monaghan
+  1994, after Batchelor 1967; gamma = 7 for water); c = c0 (rho/rho0)^((gamma-1)/2).
+  The background pressure p_b (``Params.p_background``, 0 by default) keeps p > 0 where
+  the flow's own pressure is negative (the tensile instability clumps particles there).
 * ``linear``:     p = c0^2 rho; c = c0 (the notes' 'p = c^2 rho').
 """
 from __future__ import annotations
@@ -48,7 +50,7 @@ def _gamma_c(rho, u, prm):
 
 def _tait_p(rho, u, prm):
     b = prm.c0**2 * prm.rho0 / prm.gamma
-    return b * ((rho / prm.rho0) ** prm.gamma - 1.0)
+    return b * ((rho / prm.rho0) ** prm.gamma - 1.0) + prm.p_background
 
 
 def _tait_c(rho, u, prm):
@@ -57,7 +59,7 @@ def _tait_c(rho, u, prm):
 
 def _tait_rho(p, u, prm):
     b = prm.c0**2 * prm.rho0 / prm.gamma
-    return prm.rho0 * jnp.maximum(1.0 + p / b, 1e-6) ** (1.0 / prm.gamma)
+    return prm.rho0 * jnp.maximum(1.0 + (p - prm.p_background) / b, 1e-6) ** (1.0 / prm.gamma)
 
 
 def _ideal_rho(p, u, prm):

@@ -20,6 +20,7 @@ Terms (``TERMS``; the scene's ``[effects]`` names them):
 ``wall_repulsion``       Monaghan's repulsive wall force (:mod:`jaxsph.walls`), added
                          by the scene for repulsive walls
 ``shifting``             particle shifting (:mod:`jaxsph.shifting`)
+``density_diffusion``    delta-SPH density diffusion (:mod:`jaxsph.density`)
 =======================  ==========================================================
 """
 from __future__ import annotations
@@ -48,6 +49,7 @@ TERMS = {
     "continuity": density.continuity,
     "wall_repulsion": walls.wall_repulsion,
     "shifting": shifting.shifting,
+    "density_diffusion": density.diffusion,
 }
 
 #: Terms that act per particle (or only between real particles): not run on ghost images.

@@ -58,7 +58,7 @@ INTEGRATOR_NAMES = ("euler", "leapfrog", "predictor_corrector")
 DENSITY_NAMES = ("summation", "normalised_summation", "continuity")
 PRESSURE_NAMES = ("over_rho_squared", "over_rho_product")
 EFFECT_NAMES = ("gravity", "artificial_viscosity", "physical_viscosity", "energy",
-                "shifting")
+                "shifting", "density_diffusion")
 KIND_NAMES = {"fluid": 0, "wall": 1}
 SHAPES = ("box", "frame", "surface")
 SIDE_AXES = {1: {"left": (0, 0), "right": (0, 1)},
@@ -317,6 +317,8 @@ def _build(raw: dict, file: str) -> Scene:
     pv = _effect_table(eff, "physical_viscosity", file)
     en = _effect_table(eff, "energy", file)
     sh = _effect_table(eff, "shifting", file)
+    shift_form = "lind"
+    dd = _effect_table(eff, "density_diffusion", file)
     eff.finish()
 
     # ---- particles
@@ -337,6 +339,8 @@ def _build(raw: dict, file: str) -> Scene:
     prm["rho0"] = eos_t.get("rho0", float, 1.0 if needs_u else 1000.0, positive=True)
     prm["gamma"] = eos_t.get("gamma", float, 1.4 if needs_u else 7.0, positive=True)
     prm["gas_rt_m"] = eos_t.get("gas_rt_m", float, 1.0, positive=True)
+    if eos_name == "tait":
+        prm["p_background"] = eos_t.get("p_background", float, 0.0, nonneg=True)
     c0 = eos_t.get("c0", (float, dict), 1.0 if eos_name in ("gamma_law", "ideal_gas") else REQUIRED)
     if isinstance(c0, dict):
         c0 = _sound_speed(c0, gravity, blocks, file)
@@ -369,8 +373,17 @@ def _build(raw: dict, file: str) -> Scene:
     if gravity is not None:
         prm["gravity"] = gravity
     if sh is not None:
-        prm["shift_A"] = sh.get("A", float, 2.0, positive=True)
+        shift_form = sh.get("form", str, "sun", choices=("sun", "lind"))
+        prm["shift_A"] = sh.get("A", float, 2.0 if shift_form == "lind" else 0.1,
+                                positive=True)
         sh.finish()
+    if dd is not None:
+        if density != "continuity":
+            raise SceneError("density diffusion is a term of the continuity equation: set "
+                             "sph.density = 'continuity'", file=file,
+                             key="effects.density_diffusion")
+        prm["delta"] = dd.get("delta", float, 0.1, positive=True)
+        dd.finish()
     repulsive = any(b.model is not None and b.model.type == "repulsive" for b in blocks) or \
         any(g.repulsive for g in ghosts)
     rep_t = _Table(raw.get("repulsion", {}), "repulsion", file)
@@ -412,6 +425,8 @@ def _build(raw: dict, file: str) -> Scene:
         effects.append("wall_repulsion")
     if sh is not None:
         effects.append("shifting")
+    if dd is not None:
+        effects.append("density_diffusion")
 
     # ---- time
     tt = _Table(raw.get("time", {}), "time", file)
@@ -468,7 +483,7 @@ def _build(raw: dict, file: str) -> Scene:
                     h_max, kernel, tuple(effects), density, pgrad, eos_name, smoothing,
                     symm, grad_h, energy_form, integrator, skin_h * h_max, rebuild, nformat,
                     layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
-                    allow, output, ghosts, powers)
+                    allow, output, ghosts, powers, shift_form)
 
 
 def _effect_table(eff, k, file):
@@ -770,8 +785,8 @@ def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts=()):
 def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_max, kernel,
              effects, density, pgrad, eos_name, smoothing, symm, grad_h, energy_form,
              integrator, skin, rebuild, nformat, layout, newton, h_factor, prm, t_end,
-             t_frame, n_frames, dt_given, cfl, allow, output, ghosts=(), powers=(12, 4)
-             ) -> Scene:
+             t_frame, n_frames, dt_given, cfl, allow, output, ghosts=(), powers=(12, 4),
+             shift_form="lind") -> Scene:
     """Build State/Params/Config (imports JAX), evaluate the time-step limits."""
     import jax
     if dtype == "float64":
@@ -837,7 +852,8 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                  integrator=integrator, skin=skin, rebuild_every=max(rebuild, 1),
                  neighbour_format=nformat, layout=layout, dtype=dtype,
                  newton_iterations=newton, has_walls=has_walls, walls=tuple(models),
-                 ghosts=tuple(ghosts), no_go=no_go, repulsion_powers=tuple(powers))
+                 ghosts=tuple(ghosts), no_go=no_go, repulsion_powers=tuple(powers),
+                 shifting=shift_form)
     # time-step limits from the initial state
     import warnings
     with warnings.catch_warnings():

@@ -77,6 +77,8 @@ class Params:
       dt: time step [s].
       wall_D, wall_r0: strength [m^2/s^2] and range [m] of Monaghan's repulsive wall force.
       shift_A: the constant A of particle shifting, D = A h |v| dt (Lind et al. 2012).
+      delta: the delta-SPH density-diffusion coefficient (Molteni & Colagrossi 2009).
+      p_background: background pressure of the Tait EOS [Pa].
     """
 
     h_factor: jax.Array
@@ -93,12 +95,15 @@ class Params:
     wall_D: jax.Array
     wall_r0: jax.Array
     shift_A: jax.Array
+    delta: jax.Array
+    p_background: jax.Array
 
     @classmethod
     def create(cls, dim: int, dtype=jnp.float32, **values) -> "Params":
         defaults = dict(h_factor=1.3, alpha=1.0, beta=1.0, phi_factor=0.1, c0=1.0, rho0=1.0,
                         gamma=7.0, mu=0.0, gravity=[0.0] * dim, gas_rt_m=1.0, dt=1e-4,
-                        wall_D=0.0, wall_r0=0.0, shift_A=2.0)
+                        wall_D=0.0, wall_r0=0.0, shift_A=2.0, delta=0.1,
+                        p_background=0.0)
         unknown = set(values) - set(defaults)
         if unknown:
             raise TypeError(f"unknown parameters {sorted(unknown)}; known: {sorted(defaults)}")
@@ -141,6 +146,7 @@ class Config:
       ghosts: planar mirror walls (:class:`jaxsph.walls.Ghost`).
       no_go: axis-aligned boxes ((lo...), (hi...)) no fluid particle may enter (walls).
       repulsion_powers: (p1, p2) of the repulsive wall force.
+      shifting: the particle-shifting form, 'lind' or 'sun' (:mod:`jaxsph.shifting`).
     """
 
     dim: int
@@ -170,6 +176,7 @@ class Config:
     ghosts: tuple = ()
     no_go: tuple = ()
     repulsion_powers: tuple = (12, 4)
+    shifting: str = "lind"
 
     @property
     def box(self) -> tuple:
