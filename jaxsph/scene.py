@@ -670,6 +670,10 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
                       (ohi[b_] if any(axis_of[q] == (b_, 1) for q in sides) else bhi[b_])
                       for b_ in range(dim)]
             no_go.append((tuple(box_lo), tuple(box_hi)))
+    if shape != "surface":
+        # a crossing is a fluid particle past the centres of a wall's first row of particles
+        no_go = [(tuple(q + 0.5 * dx for q in lo_), tuple(q - 0.5 * dx for q in hi_))
+                 for lo_, hi_ in no_go]
     n = len(x)
     coords = {c: x[:, a] for a, c in enumerate("xyz"[:dim])}
     rho = _field(t, "density", coords, n, None, file, positive=True)

@@ -40,7 +40,10 @@ density, ``g`` gravity, ``v_w`` the wall's prescribed velocity):
   be combined with the plane's repulsive force (``repulsive = true``).
 
 No fluid particle may cross a wall: each wall contributes axis-aligned no-go boxes
-(:attr:`Config.no_go`), and a fluid particle inside one raises the ``CROSSING`` guard.
+(:attr:`Config.no_go`), and a fluid particle inside one raises the ``CROSSING`` guard:
+for dummy walls the box spanned by the centres of the wall's particle rows (a fluid
+particle that reached the first row has gone through), for repulsive walls the far side
+of the particle line, for ghost walls the far side of the plane.
 """
 from __future__ import annotations
 
