@@ -22,8 +22,20 @@ def _err(msg: str) -> int:
     return 2
 
 
+class _UsageError(Exception):
+    """A command-line syntax error (argparse would print usage and exit)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``jaxsph: error: ...`` and exit status 2 from
+    :func:`main` instead of a usage block and ``SystemExit``."""
+
+    def error(self, message):
+        raise _UsageError(f"{self.prog}: {message}")
+
+
 def _parser():
-    p = argparse.ArgumentParser(prog="jaxsph", description="Differentiable SPH in JAX")
+    p = _Parser(prog="jaxsph", description="Differentiable SPH in JAX")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run a scene and write HDF5 frames")
     r.add_argument("scene")
@@ -33,6 +45,10 @@ def _parser():
                    help="override a scene value (TOML syntax), repeatable")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.add_argument("--resume", metavar="FILE.h5",
+                   help="continue the run in FILE.h5 from its last frame (appends to it)")
+    r.add_argument("--debug", action="store_true",
+                   help="check the guards and the time-step limits after every step")
     i = sub.add_parser("info", help="print the resolved scene")
     i.add_argument("scene")
     i.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
@@ -75,10 +91,31 @@ def _info(sc) -> str:
     return "\n".join(lines)
 
 
+def output_problem(path: str, overwrite: bool) -> str | None:
+    """Why ``path`` cannot take a new output file ('FILE: message'), or None."""
+    parent = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        return f"{path}: cannot write output: it is a directory"
+    if os.path.exists(path) and not overwrite:
+        return f"{path}: output file exists; pass --overwrite to replace it"
+    if not os.path.isdir(parent):
+        return f"{path}: cannot write output: directory {parent} does not exist"
+    if not os.access(parent, os.W_OK):
+        return f"{path}: cannot write output: directory {parent} is not writable"
+    return None
+
+
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except _UsageError as e:
+        return _err(str(e))
     from .scene import SceneError, load
     t0 = time.perf_counter()
+    if getattr(args, "out", None) and not getattr(args, "resume", None):
+        problem = output_problem(args.out, args.overwrite)  # fail before compiling
+        if problem:
+            return _err(problem)
     try:
         sc = load(args.scene, args.set, t_end=args.t_end)
     except SceneError as e:
@@ -99,6 +136,9 @@ def _run(sc, args, t0) -> int:
     out = args.out or sc.output or os.path.splitext(os.path.basename(sc.path))[0] + ".h5"
     quiet = args.quiet
     log = (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    problem = output_problem(out, args.overwrite)
+    if problem:
+        return _err(problem)
     try:
         writer = FrameWriter(out, dim=sc.cfg.dim, n=sc.n_particles, config_toml=sc.toml(),
                              mass=np.asarray(sc.state.m), kind=np.asarray(sc.state.kind),
@@ -108,7 +148,7 @@ def _run(sc, args, t0) -> int:
     except OutputExistsError as e:
         return _err(str(e))
     except OSError as e:
-        return _err(f"cannot write output {out}: {e}")
+        return _err(f"{out}: cannot write output: {e}")
 
     def write(state, aux, t, step):
         extra = {"h": np.asarray(aux.h)} if sc.cfg.smoothing == "variable" else {}

@@ -44,5 +44,9 @@ def evaluate(text: str, coords: dict) -> np.ndarray:
             raise ExpressionError(f"only the functions {', '.join(FUNCTIONS)} may be "
                                   f"called in {text!r}")
     n = len(next(iter(coords.values())))
-    val = eval(compile(tree, "<scene>", "eval"), {"__builtins__": {}}, names)  # noqa: S307
+    try:
+        with np.errstate(all="ignore"):  # inf/nan are reported by the caller
+            val = eval(compile(tree, "<scene>", "eval"), {"__builtins__": {}}, names)  # noqa: S307
+    except (ArithmeticError, TypeError, ValueError) as e:
+        raise ExpressionError(f"cannot evaluate {text!r}: {e}") from None
     return np.broadcast_to(np.asarray(val, dtype=np.float64), (n,)).copy()

@@ -131,6 +131,10 @@ def with_capacity(nbrs, capacity: int, n: int):
     per row (dense), so later updates keep that static size."""
     idx = nbrs.idx
     cur = idx.shape[-1]
+    if nbrs.format == partition.NeighborListFormat.Dense:
+        # a row holds at most n neighbours, and jax-md's all-pairs rebuild returns rows
+        # of at most n (a wider list makes its rebuild/keep branches disagree in shape)
+        capacity = min(capacity, n)
     if capacity <= cur:
         return nbrs
     pad = [(0, 0)] * (idx.ndim - 1) + [(0, capacity - cur)]

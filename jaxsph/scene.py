@@ -212,6 +212,9 @@ def _apply_override(raw, keys, val, file):
                 raise SceneError(f"no block {k!r}", file=file, key=".".join(keys)) from None
             continue
         d = d.setdefault(k, {})
+        if not isinstance(d, (dict, list)):
+            raise SceneError(f"{k!r} is a value, not a table", file=file,
+                             key=".".join(keys))
     if isinstance(d, list):
         raise SceneError("cannot set a whole block", file=file, key=".".join(keys))
     d[keys[-1]] = val
@@ -621,9 +624,12 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
             else:
                 raise SceneError(f"EOS {eos_name!r} needs 'pressure' or 'energy' in every "
                                  f"block", file=file, key=f"block[{blocks.index(b)}]")
+        for i, (b, ub) in enumerate(zip(blocks, us)):
+            if np.any(ub < 0):
+                src = "energy" if b.u is not None else "pressure"
+                raise SceneError(f"gives a negative internal energy (min {ub.min():.4g}); "
+                                 f"u must be >= 0", file=file, key=f"block[{i}].{src}")
         u = np.concatenate(us)
-        if np.any(u < 0):
-            raise SceneError("internal energy must be >= 0", file=file, key="block")
     hvals = None
     if smoothing == "variable":
         hvals = h_factor * (m / rho) ** (1.0 / dim)

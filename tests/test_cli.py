@@ -47,27 +47,7 @@ def test_existing_output_refused_without_overwrite(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
-BAD = [
-    ("sph.kernel", '"cubic"', "unknown value 'cubic' (did you mean 'cubic_spline'?)"),
-    ("eos.type", '"tate"', "unknown value 'tate' (did you mean 'tait'?)"),
-    ("sph.h_factor", "-1.0", "sph.h_factor: must be positive, got -1.0"),
-    ("eos.c0", "0.0", "eos.c0: must be positive, got 0.0"),
-    ("block.0.dx", "0.0", "block[0].dx: must be positive, got 0.0"),
-    ("time.dt", "0.01", "time.dt: dt = 0.01 is above the cfl_viscous limit"),
-    ("sph.integrator", '"rk4"', "unknown value 'rk4'"),
-    ("effects.gravty", "[0.0, -1.0]", "effects.gravty: unknown effect (did you mean 'gravity'?)"),
-]
-
-
-@pytest.mark.parametrize("key,value,message", BAD, ids=[b[0] for b in BAD])
-def test_bad_input_one_line_exit_2(key, value, message):
-    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "info", TG, "--set", f"{key}={value}"],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("jaxsph: error: "), r.stderr
-    assert message in lines[0]
-    assert "Traceback" not in r.stderr
+# the bad-input table (exit status 2, one line, exact messages) is tests/test_bad_input.py
 
 
 def test_unreadable_toml_names_the_line(tmp_path):

@@ -1,0 +1,277 @@
+"""Malformed input through the CLI: one line ``jaxsph: error: FILE: key: message``, exit
+status 2, no traceback.  Each row names the exact (stable) text the message must hold.
+
+The rows run in-process (``jaxsph.cli.main``); a few run as a real subprocess to check
+the exit status and the absence of a traceback end to end.  Non-positive mass is not a
+row of its own: a block's mass is ``density * dx**dim``, so the density and dx rows
+cover it.
+"""
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+from jaxsph.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+#: a 20-particle 1D gas: cheap to validate (the rows that reach the time-step limits
+#: compile its right-hand side)
+BASE = """\
+[scene]
+name = "tiny"
+dim = 1
+dtype = "float64"
+
+[domain]
+lo = [0.0]
+hi = [1.0]
+
+[sph]
+smoothing = "variable"
+h_factor = 2.0
+integrator = "leapfrog"
+
+[eos]
+type = "gamma_law"
+gamma = 1.4
+
+[effects]
+artificial_viscosity = { alpha = 1.0, beta = 2.0 }
+energy = { form = "asymmetric" }
+
+[[block]]
+name = "gas"
+lo = [0.0]
+hi = [1.0]
+dx = 0.05
+density = 1.0
+pressure = 1.0
+
+[time]
+t_end = 0.01
+output_every = 0.005
+"""
+
+SECOND_BLOCK = """
+[[block]]
+name = "copy"
+lo = [0.0]
+hi = [0.5]
+dx = 0.05
+density = 1.0
+pressure = 1.0
+"""
+
+# the cfl_viscous limit of BASE at rest: 0.25 h / (c (1 + 0.6 alpha)), h = 2 dx = 0.1,
+# c = sqrt(gamma p / rho) (Monaghan & Kos 1999); the periodic check needs
+# 2 (kappa + skin) h_max with h_max = 1.5 * 2 * (m/rho) at dx = 0.2: 2 * 2.3 * 0.6
+CFL_LIMIT = 0.25 * 0.1 / (math.sqrt(1.4) * (1 + 0.6 * 1.0))
+PERIODIC_NEED = 2 * (2.0 + 0.3) * 1.5 * 2.0 * 0.2
+
+
+def S(*pairs):
+    """--set arguments."""
+    out = []
+    for p in pairs:
+        out += ["--set", p]
+    return out
+
+
+# (id, extra CLI arguments, text edit (old, new) or None, expected message text)
+# {scene} stands for the scene file's path.
+ROWS = [
+    # unknown names, with the closest valid one
+    ("kernel", S('sph.kernel="cubc"'), None,
+     "{scene}: sph.kernel: unknown value 'cubc' (did you mean 'cubic_spline'?)"),
+    ("effect", S("effects.visc=true"), None,
+     "{scene}: effects.visc: unknown effect (did you mean 'artificial_viscosity'?)"),
+    ("eos", S('eos.type="gama_law"'), None,
+     "{scene}: eos.type: unknown value 'gama_law' (did you mean 'gamma_law'?)"),
+    ("integrator", S('sph.integrator="leapfrg"'), None,
+     "{scene}: sph.integrator: unknown value 'leapfrg' (did you mean 'leapfrog'?)"),
+    ("energy-form", S('effects.energy.form="symetric"'), None,
+     "{scene}: effects.energy.form: unknown value 'symetric' (did you mean 'symmetric'?)"),
+    ("symmetrisation", S('sph.symmetrisation="harmonik"'), None,
+     "{scene}: sph.symmetrisation: unknown value 'harmonik' (did you mean 'harmonic'?)"),
+    ("kind", S('block.0.kind="wal"'), None,
+     "{scene}: block[0].kind: unknown value 'wal' (did you mean 'wall'?)"),
+    ("unknown-key", S('sph.smothing="variable"'), None,
+     "{scene}: sph.smothing: unknown key (did you mean 'smoothing'?)"),
+    ("unknown-section", S("tme.t_end=1.0"), None,
+     "{scene}: tme: unknown section (did you mean 'time'?)"),
+    ("unknown-effect-key", S("effects.artificial_viscosity.alpah=1.0"), None,
+     "{scene}: effects.artificial_viscosity.alpah: unknown key (did you mean 'alpha'?)"),
+    # missing required keys
+    ("missing-dim", [], ("dim = 1\n", ""), "{scene}: scene.dim: missing required key"),
+    ("missing-dx", [], ("dx = 0.05\n", ""), "{scene}: block[0].dx: missing required key"),
+    ("missing-eos", [], ('type = "gamma_law"\n', ""), "{scene}: eos.type: missing required key"),
+    ("missing-t_end", [], ("t_end = 0.01\n", ""), "{scene}: time.t_end: missing required key"),
+    ("missing-density", [], ("density = 1.0\n", ""),
+     "{scene}: block[0].density: missing required key"),
+    ("missing-c0", S('eos.type="tait"', "effects.energy=false"), None,
+     "{scene}: eos.c0: missing required key"),
+    ("no-blocks", [], ("[[block]]", "[unused]"),
+     "{scene}: unused: unknown section"),
+    # wrong types and shapes
+    ("type-dim", S('scene.dim="1"'), None, "{scene}: scene.dim: expected an integer, got str '1'"),
+    ("type-dx", S('block.0.dx="a"'), None, "{scene}: block[0].dx: expected a number, got str 'a'"),
+    ("type-periodic", S("domain.periodic=[1]"), None,
+     "{scene}: domain.periodic: entry 0 must be true or false, got 1"),
+    ("type-length", S("block.0.lo=[0.0, 1.0]"), None,
+     "{scene}: block[0].lo: expected 1 values (one per axis), got 2"),
+    ("type-dt", S('time.dt="fast"'), None,
+     "{scene}: time.dt: expected a number or 'auto', got 'fast'"),
+    ("type-block", S("block=1"), None, "{scene}: block: write particle blocks as [[block]]"),
+    # non-positive h, dx, c, density (mass = density dx^d), t_end
+    ("h-zero", S("sph.h_factor=0"), None, "{scene}: sph.h_factor: must be positive, got 0.0"),
+    ("dx-negative", S("block.0.dx=-0.05"), None,
+     "{scene}: block[0].dx: must be positive, got -0.05"),
+    ("c0-negative", S('eos.type="tait"', "effects.energy=false", "eos.c0=-1.0"), None,
+     "{scene}: eos.c0: must be positive, got -1.0"),
+    ("density-zero", S("block.0.density=0"), None,
+     "{scene}: block[0].density: must be positive (min 0)"),
+    ("density-expression-negative", S('block.0.density="x - 0.5"'), None,
+     "{scene}: block[0].density: must be positive (min -0.475)"),
+    ("t_end-negative", ["--t-end", "-1"], None, "{scene}: time.t_end: must be positive, got -1.0"),
+    # expressions
+    ("expression-division", S('block.0.density="1/0"'), None,
+     "{scene}: block[0].density: cannot evaluate '1/0': division by zero"),
+    ("expression-syntax", S('block.0.density="x +"'), None,
+     "{scene}: block[0].density: cannot parse expression 'x +': invalid syntax"),
+    ("expression-name", S('block.0.density="rho + 1"'), None,
+     "{scene}: block[0].density: unknown name 'rho' in 'rho + 1'"),
+    # geometry
+    ("outside-domain", S("block.0.lo=[-0.5]"), None,
+     "{scene}: block[0]: 10 particle(s) outside the domain, first at [-0.475]"),
+    ("same-place", [], ("[time]", SECOND_BLOCK + "\n[time]"),
+     "{scene}: block: two particles at the same place [0.025] (overlapping blocks?)"),
+    ("periodic-short", S("domain.periodic=[true]", "block.0.dx=0.2"), None,
+     f"{{scene}}: domain.hi: periodic axis 0 is 1 long, shorter than twice the kernel "
+     f"support plus skin ({PERIODIC_NEED:.4g})"),
+    ("domain-empty", S("domain.hi=[0.0]"), None,
+     "{scene}: domain.hi: hi[0] = 0.0 must exceed lo[0] = 0.0"),
+    ("dx-not-whole", S("block.0.dx=0.03"), None,
+     "{scene}: block[0].dx: the box [0.0]..[1.0] is not a whole number of spacings dx = 0.03"),
+    # time step, EOS and energy
+    ("dt-above-limit", S("time.dt=1.0"), None,
+     f"{{scene}}: time.dt: dt = 1 is above the cfl_viscous limit {CFL_LIMIT:.6g}"),
+    ("gamma-law-no-energy", S("effects.energy=false"), None,
+     "{scene}: effects.energy: EOS 'gamma_law' needs the internal energy: add [effects.energy]"),
+    ("gamma-law-no-pressure", [], ("pressure = 1.0\n", ""),
+     "{scene}: block[0]: EOS 'gamma_law' needs 'pressure' or 'energy' in every block"),
+    ("negative-energy", S("block.0.pressure=-1.0"), None,
+     "{scene}: block[0].pressure: gives a negative internal energy (min -2.5)"),
+    ("grad-h-constant", S('sph.smoothing="constant"', "sph.grad_h=true"), None,
+     "{scene}: sph.grad_h: grad-h terms need smoothing = 'variable'"),
+    # unreadable TOML, with its line
+    ("toml-syntax", [], ('name = "tiny"', "name = "),
+     "{scene}: not valid TOML: Invalid value (at line 2, column 8)"),
+    # --set and argument syntax
+    ("set-no-equals", S("scene"), None, "--set expects section.key=value, got 'scene'"),
+    ("set-empty-key", S("=1"), None, "--set expects section.key=value, got '=1'"),
+    ("set-into-value", S("scene.name.x=1"), None,
+     "{scene}: scene.name.x: 'name' is a value, not a table"),
+    ("set-no-block", S("block.3.dx=1.0"), None, "{scene}: block.3.dx: no block '3'"),
+    ("argument-type", ["--t-end", "abc"], None,
+     "jaxsph run: argument --t-end: invalid float value: 'abc'"),
+]
+# the lead's wall rows (unknown boundary type, particles inside walls) and the
+# reference-CSV rows join this table with those features
+
+
+def _scene(tmp_path, edit):
+    text = BASE
+    if edit is not None:
+        old, new = edit
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def _one_error_line(capsys, rc):
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("jaxsph: error: "), err
+    return lines[0]
+
+
+def test_table_is_large_enough():
+    assert len(ROWS) >= 25
+    assert len({r[0] for r in ROWS}) == len(ROWS)
+
+
+@pytest.mark.parametrize("extra,edit,message", [r[1:] for r in ROWS], ids=[r[0] for r in ROWS])
+def test_bad_scene(tmp_path, capsys, extra, edit, message):
+    scene = _scene(tmp_path, edit)
+    cmd = "info" if not extra[:1] == ["--t-end"] else "run"
+    rc = main([cmd, scene, *extra] + (["--out", str(tmp_path / "o.h5")] if cmd == "run" else []))
+    line = _one_error_line(capsys, rc)
+    assert message.format(scene=scene) in line
+
+
+def test_missing_scene_file(tmp_path, capsys):
+    missing = str(tmp_path / "nope.toml")
+    line = _one_error_line(capsys, main(["info", missing]))
+    assert line == f"jaxsph: error: {missing}: no such scene file"
+
+
+def test_scene_file_is_a_directory(tmp_path, capsys):
+    line = _one_error_line(capsys, main(["info", str(tmp_path)]))
+    assert line.startswith(f"jaxsph: error: {tmp_path}: cannot read scene file: ")
+
+
+def test_output_in_missing_directory(tmp_path, capsys):
+    out = str(tmp_path / "no" / "dir" / "x.h5")
+    line = _one_error_line(capsys, main(["run", _scene(tmp_path, None), "--out", out]))
+    assert line == (f"jaxsph: error: {out}: cannot write output: directory "
+                    f"{tmp_path / 'no' / 'dir'} does not exist")
+
+
+def test_output_that_cannot_be_created(tmp_path, capsys):
+    # /proc refuses new files even for root (a chmod'ed directory does not stop root)
+    line = _one_error_line(capsys, main(["run", _scene(tmp_path, None), "--out",
+                                         "/proc/jaxsph_test.h5"]))
+    assert line.startswith("jaxsph: error: /proc/jaxsph_test.h5: cannot write output: ")
+
+
+def test_output_is_a_directory(tmp_path, capsys):
+    line = _one_error_line(capsys, main(["run", _scene(tmp_path, None), "--out",
+                                         str(tmp_path)]))
+    assert line == f"jaxsph: error: {tmp_path}: cannot write output: it is a directory"
+
+
+def test_existing_output_refused_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "x.h5"
+    out.write_bytes(b"keep me")
+    scene = _scene(tmp_path, None)
+    line = _one_error_line(capsys, main(["run", scene, "--out", str(out)]))
+    assert line == f"jaxsph: error: {out}: output file exists; pass --overwrite to replace it"
+    assert out.read_bytes() == b"keep me"
+    # (the free ends of the tiny gas expand: give h room to grow)
+    assert main(["run", scene, "--out", str(out), "--overwrite", "--quiet",
+                 "--set", "sph.h_max_factor=3.0"]) == 0
+    assert out.read_bytes() != b"keep me"
+
+
+@pytest.mark.parametrize("extra,edit,message", [
+    (S('sph.kernel="cubc"'), None, "sph.kernel: unknown value 'cubc'"),
+    ([], ('name = "tiny"', "name = "), "not valid TOML: Invalid value (at line 2, column 8)"),
+    (["--t-end", "abc"], None, "argument --t-end: invalid float value: 'abc'"),
+], ids=["name", "toml", "argument"])
+def test_subprocess_exit_status_and_no_traceback(tmp_path, extra, edit, message):
+    scene = _scene(tmp_path, edit)
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "run", scene, *extra],
+                       capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxsph: error: ") and message in lines[0]
