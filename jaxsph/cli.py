@@ -1,17 +1,24 @@
 """Command line: ``jaxsph run`` and ``jaxsph info``.
 
     jaxsph run CASE.toml [--out FILE.h5] [--t-end T] [--set section.key=value ...]
-                         [--overwrite] [--quiet]
+                         [--overwrite] [--quiet] [--resume FILE.h5] [--debug]
     jaxsph info CASE.toml [--set ...]
 
 Bad input gives one line ``jaxsph: error: FILE: key: message`` and exit status 2.
+SIGINT / SIGTERM stop the run once the frame in progress is written (a second signal
+stops at once); the file is closed with every completed frame, exit status 130 / 143.
+``--resume FILE.h5`` continues from the file's last frame (its checkpoint, see
+:meth:`jaxsph.simulate.Simulation.checkpoint`) and appends to it.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 
 __all__ = ["main"]
@@ -126,6 +133,115 @@ def main(argv=None) -> int:
     return _run(sc, args, t0)
 
 
+class _Stopped(Exception):
+    """A stop request (SIGINT / SIGTERM) honoured after a completed frame."""
+
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def stop_requests(signals=(signal.SIGINT, signal.SIGTERM)):
+    """Within the block the first SIGINT or SIGTERM is recorded in the yielded list (the
+    run stops once the frame in progress is written); a second one raises
+    ``KeyboardInterrupt`` at once.  The previous handlers are restored on exit.  Outside
+    the main thread (where handlers cannot be installed) nothing is changed."""
+    got: list = []
+
+    def handler(signum, frame):
+        if got:
+            raise KeyboardInterrupt
+        got.append(signum)
+
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    old = {sig: signal.signal(sig, handler) for sig in signals}
+    try:
+        yield got
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+_IGNORED_ON_RESUME = (("time", "t_end"), ("time", "n_frames"))
+
+
+def _flat(d, prefix=()):
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, prefix + (k,)))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for i, x in enumerate(v):
+                out.update(_flat(x, prefix + (k, str(i))))
+        else:
+            out[prefix + (k,)] = v
+    return out
+
+
+def config_mismatch(file_config: str, scene_config: str) -> str | None:
+    """The first difference between two resolved scenes (TOML text) that forbids a
+    resume, as 'key: A in the file, B here', or None.  ``time.t_end`` (and the frame
+    count it implies) may differ: a resume may run further than the first run."""
+    import tomllib
+    a, b = _flat(tomllib.loads(file_config)), _flat(tomllib.loads(scene_config))
+    for k in sorted(set(a) | set(b), key=lambda k: (k[0] == "resolved", k)):  # user keys first
+        if k in _IGNORED_ON_RESUME or a.get(k) == b.get(k):
+            continue
+        missing = "(absent)"
+        return (f"{'.'.join(k)}: {a.get(k, missing)!r} in the file, "
+                f"{b.get(k, missing)!r} here")
+    return None
+
+
+def _resume_plan(sc, path):
+    """(checkpoint, frames left) for ``--resume path``, or raise ValueError('why')."""
+    import numpy as np
+
+    from .output import read_checkpoint
+    try:
+        import h5py
+        with h5py.File(path, "r") as f:
+            config = f.attrs["config"]
+            config = config.decode() if isinstance(config, bytes) else str(config)
+            mass, kind, steps = f["mass"][()], f["kind"][()], f["step"][()]
+    except (OSError, KeyError) as e:
+        raise ValueError(f"not a jaxsph output file ({e})") from None
+    if mass.shape[0] != sc.n_particles:
+        raise ValueError(f"the file holds {mass.shape[0]} particles, the scene "
+                         f"{sc.n_particles}")
+    diff = config_mismatch(config, sc.toml())
+    if diff:
+        raise ValueError(f"the file was written for another scene: {diff}")
+    if not (np.array_equal(mass, np.asarray(sc.state.m))
+            and np.array_equal(kind, np.asarray(sc.state.kind))):
+        raise ValueError("the particle masses or kinds differ from the scene's")
+    ck = read_checkpoint(path)
+    done = ck["frames"] - 1
+    if ck["step"] != done * sc.steps_per_frame or steps[0] != 0:
+        raise ValueError(f"frame steps {steps[0]}..{ck['step']} do not match "
+                         f"{sc.steps_per_frame} steps per frame from step 0")
+    return ck, sc.n_frames - done
+
+
+def _checkpoint_payload(sim):
+    c = sim.checkpoint()
+    arrays = {f"carry.{k}": v for k, v in c.pop("carry").items()}
+    arrays.update({f"nbrs.{k}": v for k, v in c.pop("nbrs").items()})
+    return arrays, c
+
+
+def _resume_dict(ck):
+    arrays, attrs = ck["arrays"], ck["attrs"]
+    return {"carry": {k[6:]: v for k, v in arrays.items() if k.startswith("carry.")},
+            "nbrs": {k[5:]: v for k, v in arrays.items() if k.startswith("nbrs.")},
+            "step": ck["step"], **{k: attrs[k] for k in
+                                   ("rebuild_every", "capacity_multiplier",
+                                    "cell_list_capacity")}}
+
+
 def _run(sc, args, t0) -> int:
     import numpy as np
 
@@ -133,29 +249,58 @@ def _run(sc, args, t0) -> int:
     from .output import FrameWriter, OutputExistsError
     from .simulate import Simulation, SimulationError
 
-    out = args.out or sc.output or os.path.splitext(os.path.basename(sc.path))[0] + ".h5"
     quiet = args.quiet
     log = (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
-    problem = output_problem(out, args.overwrite)
-    if problem:
-        return _err(problem)
-    try:
-        writer = FrameWriter(out, dim=sc.cfg.dim, n=sc.n_particles, config_toml=sc.toml(),
-                             mass=np.asarray(sc.state.m), kind=np.asarray(sc.state.kind),
-                             energy=sc.state.u is not None, version=__version__,
-                             overwrite=args.overwrite,
-                             extra_fields={"h": ()} if sc.cfg.smoothing == "variable" else None)
-    except OutputExistsError as e:
-        return _err(str(e))
-    except OSError as e:
-        return _err(f"{out}: cannot write output: {e}")
+    resume = None
+    if args.resume:
+        out = args.resume
+        if args.out and os.path.abspath(args.out) != os.path.abspath(out):
+            return _err(f"{out}: --resume appends to its file; --out {args.out} differs")
+        try:
+            ck, n_left = _resume_plan(sc, out)
+        except ValueError as e:
+            return _err(f"{out}: cannot resume: {e}")
+        if n_left <= 0:
+            log(f"jaxsph: {out} already holds all {sc.n_frames} frames; nothing to do")
+            return 0
+        resume = _resume_dict(ck)
+        try:
+            writer = FrameWriter.reopen(out)
+        except OSError as e:
+            return _err(f"{out}: cannot resume: cannot open for writing: {e}")
+    else:
+        n_left = sc.n_frames
+        out = args.out or sc.output or os.path.splitext(os.path.basename(sc.path))[0] + ".h5"
+        problem = output_problem(out, args.overwrite)
+        if problem:
+            return _err(problem)
+        try:
+            writer = FrameWriter(out, dim=sc.cfg.dim, n=sc.n_particles,
+                                 config_toml=sc.toml(), mass=np.asarray(sc.state.m),
+                                 kind=np.asarray(sc.state.kind),
+                                 energy=sc.state.u is not None, version=__version__,
+                                 overwrite=args.overwrite,
+                                 extra_fields={"h": ()} if sc.cfg.smoothing == "variable"
+                                 else None)
+        except OutputExistsError as e:
+            return _err(f"{e.path}: output file exists; pass --overwrite to replace it")
+        except OSError as e:
+            return _err(f"{out}: cannot write output: {e}")
+
+    sim_box = []  # the Simulation, once built (the writer stores its checkpoint)
+    last_frame = [None, None]  # step, time of the last frame written
 
     def write(state, aux, t, step):
         extra = {"h": np.asarray(aux.h)} if sc.cfg.smoothing == "variable" else {}
+        arrays, attrs = _checkpoint_payload(sim_box[0])
+        writer.write_checkpoint(step, arrays, attrs)
         writer.append(time=t, step=step, position=np.asarray(state.x),
                       velocity=np.asarray(state.v), density=np.asarray(aux.rho),
                       pressure=np.asarray(aux.p),
                       energy=None if state.u is None else np.asarray(state.u), **extra)
+        last_frame[:] = [step, t]
+        if stops:
+            raise _Stopped(stops[0])
 
     tty = sys.stderr.isatty()
     last = [0.0]
@@ -171,25 +316,44 @@ def _run(sc, args, t0) -> int:
         print(("\r" + line) if tty else line, end="" if tty and not final else "\n",
               file=sys.stderr, flush=True)
 
-    try:
-        log(f"jaxsph: {sc.name}: {sc.n_particles} particles, {sc.n_frames} frames x "
-            f"{sc.steps_per_frame} steps, dt {sc.dt:.4g} -> {out}")
-        sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame,
-                         n_frames=sc.n_frames, steps_per_frame=sc.steps_per_frame, log=log)
-        log(f"jaxsph: compiled in {sim.stats.compile_s:.2f} s (start-up "
-            f"{time.perf_counter() - t0:.2f} s)")
-        sim.run(writer=write, progress=progress)
-    except SimulationError as e:
+    def interrupted(signum):
         writer.close()
-        return _err(f"{sc.path}: {e}")
-    except KeyboardInterrupt:
-        writer.close()
-        print(f"\njaxsph: interrupted; {writer.n_frames} frames kept in {out}", file=sys.stderr)
-        return 130
-    writer.close()
+        name = signal.Signals(signum).name
+        where = (f" after step {last_frame[0]} (t = {last_frame[1]:.6g})"
+                 if last_frame[0] is not None else "")
+        print(f"\njaxsph: stopped by {name}{where}; {writer.n_frames} frames kept in {out} "
+              f"(continue with --resume {out})", file=sys.stderr, flush=True)
+        return 128 + int(signum)
+
+    with stop_requests() as stops:
+        try:
+            what = "resuming" if resume else "running"
+            log(f"jaxsph: {sc.name}: {what} {sc.n_particles} particles, {n_left} frames x "
+                f"{sc.steps_per_frame} steps, dt {sc.dt:.4g} -> {out}")
+            sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame,
+                             n_frames=n_left, steps_per_frame=sc.steps_per_frame, log=log,
+                             resume=resume, **_guard_options(sc, args))
+            sim_box.append(sim)
+            log(f"jaxsph: compiled in {sim.stats.compile_s:.2f} s (start-up "
+                f"{time.perf_counter() - t0:.2f} s)")
+            sim.run(writer=write, progress=progress, write_initial=resume is None)
+        except SimulationError as e:
+            writer.close()
+            return _err(f"{sc.path}: {e}")
+        except _Stopped as e:
+            return interrupted(e.signum)
+        except KeyboardInterrupt:
+            return interrupted(stops[0] if stops else signal.SIGINT)
+        finally:
+            writer.close()
     log(f"jaxsph: wrote {writer.n_frames} frames to {out} "
         f"({sim.stats.steps} steps in {sim.stats.run_s:.2f} s)")
     return 0
+
+
+def _guard_options(sc, args) -> dict:
+    """Simulation keywords for the run-time guards chosen on the command line."""
+    return {}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -62,7 +62,7 @@ from xml.sax.saxutils import quoteattr, escape
 import h5py
 import numpy as np
 
-__all__ = ["OutputExistsError", "FrameWriter", "read", "read_frame"]
+__all__ = ["OutputExistsError", "FrameWriter", "read", "read_frame", "read_checkpoint"]
 
 _GZIP_LEVEL = 4
 _SCALAR_CHUNK = 1024
@@ -330,6 +330,77 @@ class FrameWriter:
         self._write_xdmf()
 
     # ------------------------------------------------------------------
+    @classmethod
+    def reopen(cls, path) -> "FrameWriter":
+        """Open an existing output file to append frames (``--resume``).
+
+        Any trailing partial frame (data written, ``time`` not) is dropped, so the file
+        holds exactly ``len(time)`` frames before the next :meth:`append`.
+        """
+        self = cls.__new__(cls)
+        self._file = None
+        self._closed = True
+        self.path = Path(os.fspath(path))
+        self.xdmf_path = _sidecar_path(self.path)
+        f = h5py.File(self.path, "r+")
+        try:
+            self.dim = int(f.attrs["dim"])
+            self.n = int(f["mass"].shape[0])
+            nf = int(f["time"].shape[0])
+            names = _frame_dataset_names(f)
+            self.energy = "energy" in names
+            self.extra_fields = {k: tuple(f[k].shape[2:]) for k in names
+                                 if k not in _RESERVED_NAMES}
+            comp = f["position"].compression if "position" in f else None
+            self._comp = {} if comp is None else {
+                "compression": comp, "compression_opts": f["position"].compression_opts,
+                "shuffle": f["position"].shuffle}
+            for k in names:
+                if f[k].shape[0] > nf:
+                    f[k].resize(nf, axis=0)
+            if f["step"].shape[0] > nf:
+                f["step"].resize(nf, axis=0)
+        except BaseException:
+            f.close()
+            raise
+        self._file, self._closed, self._n_frames = f, False, nf
+        return self
+
+    def write_checkpoint(self, step: int, arrays: Mapping[str, np.ndarray],
+                         attrs: Mapping[str, Any]) -> None:
+        """Store what a resume from the frame about to be appended needs.
+
+        Two slots (``checkpoint/0`` and ``checkpoint/1``) alternate, each with its
+        ``step`` attribute written last: the next :meth:`append` flushes the new slot
+        with its frame, and until then the other slot still matches the last complete
+        frame, so a process killed between the two leaves a consistent pair.  Datasets
+        are contiguous and overwritten in place (no file growth per frame).
+        """
+        f = self._file
+        root = f.require_group("checkpoint")
+        last = int(f["step"][self._n_frames - 1]) if self._n_frames else None
+        slot = "0"
+        if "0" in root and root["0"].attrs.get("step", -1) == last:
+            slot = "1"
+        g = root.require_group(slot)
+        if "step" in g.attrs:
+            del g.attrs["step"]
+        for name in list(g):
+            if name not in arrays:
+                del g[name]
+        for name, arr in arrays.items():
+            arr = np.asarray(arr)
+            if name in g and (g[name].shape != arr.shape or g[name].dtype != arr.dtype):
+                del g[name]
+            if name in g:
+                g[name][...] = arr
+            else:
+                g.create_dataset(name, data=arr)
+        for k, v in attrs.items():
+            g.attrs[k] = v
+        g.attrs["step"] = np.int64(step)
+
+    # ------------------------------------------------------------------
     def _write_xdmf(self) -> None:
         text = self._xdmf_text()
         directory = self.xdmf_path.parent
@@ -498,6 +569,23 @@ def read(path) -> dict:
                 out[name] = obj[()]
         out["attrs"] = _read_attrs(f)
     return out
+
+
+def read_checkpoint(path) -> dict:
+    """The checkpoint of the last complete frame: ``{'step', 'time', 'frames',
+    'arrays': {name: array}, 'attrs': {...}}``.  ``ValueError`` if there is none."""
+    with h5py.File(os.fspath(path), "r") as f:
+        nf = f["time"].shape[0]
+        if nf == 0:
+            raise ValueError("the file holds no complete frame")
+        step = int(f["step"][nf - 1])
+        for g in f.get("checkpoint", {}).values():
+            if g.attrs.get("step", None) == step:
+                return {"step": step, "time": float(f["time"][nf - 1]), "frames": nf,
+                        "arrays": {k: g[k][()] for k in g},
+                        "attrs": {k: _attr_value(v) for k, v in g.attrs.items()}}
+    raise ValueError(f"no checkpoint for the last frame (step {step}); the file was not "
+                     f"written by 'jaxsph run', or by an older version")
 
 
 def read_frame(path, index: int = -1) -> dict:

@@ -165,6 +165,38 @@ def make_rollout(cfg: Config, search, n_steps: int, *, checkpoint: str = "block"
     return rollout
 
 
+def _leaf_name(path) -> str:
+    return ".".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k))))
+                    for k in path)
+
+
+def carry_arrays(carry: Carry) -> dict:
+    """{'state.x': array, 'rates.dv': array, ...}: every leaf of the carry, as NumPy."""
+    leaves, _ = jax.tree_util.tree_flatten_with_path(carry)
+    return {_leaf_name(p): np.asarray(v) for p, v in leaves}
+
+
+def carry_from_arrays(template: Carry, arrays: dict) -> Carry:
+    """The carry with ``template``'s structure and the leaves stored in ``arrays``
+    (names as :func:`carry_arrays` gives them; shapes and dtypes must match)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    out = []
+    for path, leaf in leaves:
+        name = _leaf_name(path)
+        if name not in arrays:
+            raise ValueError(f"the checkpoint has no {name!r}")
+        a = np.asarray(arrays[name])
+        if a.shape != leaf.shape or a.dtype != leaf.dtype:
+            raise ValueError(f"checkpoint {name!r} is {a.dtype}{list(a.shape)}, the scene "
+                             f"needs {leaf.dtype}{list(leaf.shape)}")
+        out.append(jnp.asarray(a))
+    extra = set(arrays) - {_leaf_name(p) for p, _ in leaves}
+    if extra:
+        raise ValueError(f"the checkpoint holds fields this scene does not have: "
+                         f"{sorted(extra)}")
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
 def plan_steps(t_frame: float, dt_max: float, k: int) -> tuple[int, int, float]:
     """Steps per frame (a multiple of k), the block length and dt <= dt_max."""
     n = max(1, math.ceil(t_frame / dt_max * (1 - 1e-12)))
@@ -192,23 +224,33 @@ class Simulation:
 
     def __init__(self, cfg: Config, state: State, params: Params, *, t_frame: float,
                  n_frames: int, steps_per_frame: int, log: Callable = None,
-                 step0: int = 0, t0: float = 0.0):
+                 step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None):
         self.cfg, self.params = cfg, params
         self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self._cap_mult = 1.25
-        self.search = neighbours.make(cfg)
+        self.first_step = step0
+        if resume is not None:  # see checkpoint()
+            self._cap_mult = float(resume["capacity_multiplier"])
+            self.cfg = cfg = cfg.replace(rebuild_every=int(resume["rebuild_every"]))
+            self.first_step = int(resume["step"])
+        self.search = neighbours.make(cfg, capacity_multiplier=self._cap_mult)
         self.stats = RunStats()
         self.step0, self.t0 = step0, t0
         self._init_fn, _, self._rhs = make_step(cfg)
         n = state.n
-        nb = self.search.allocate(state.x)
-        cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
-                                          cfg.neighbour_format == "dense")
-        self.nbrs = neighbours.with_capacity(nb, cap, n)
-        self.stats.capacity = cap
+        if resume is None:
+            nb = self.search.allocate(state.x)
+            cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
+                                              cfg.neighbour_format == "dense")
+            self.nbrs = neighbours.with_capacity(nb, cap, n)
+        else:
+            self.nbrs = self._restore_nbrs(resume)
+        self.stats.capacity = int(self.nbrs.idx.shape[-1])
         with neighbours.quiet():
             self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
+        if resume is not None:
+            self.carry = carry_from_arrays(self.carry, resume["carry"])
         self._compile()
         self._diag = jax.jit(lambda s, p, idx: self._rhs(s, p, idx)[1])
 
@@ -220,6 +262,29 @@ class Simulation:
                                                0).compile()
         self.stats.compile_s += _time.perf_counter() - t
 
+    def checkpoint(self) -> dict:
+        """What a bitwise resume needs besides the scene: every leaf of the carry (the
+        leapfrog rates, the lagged density behind variable h, ...), the neighbour list
+        as built (indices, reference positions, capacities: a fresh build would sum the
+        same pairs in another order) and the run-time choices (rebuild interval,
+        capacity multiplier), plus the step reached.  Plain NumPy / Python values."""
+        cl = self.nbrs.cell_list_capacity
+        return {"carry": carry_arrays(self.carry),
+                "nbrs": {"idx": np.asarray(self.nbrs.idx),
+                         "reference_position": np.asarray(self.nbrs.reference_position)},
+                "rebuild_every": int(self.cfg.rebuild_every),
+                "capacity_multiplier": float(self._cap_mult),
+                "cell_list_capacity": -1 if cl is None else int(cl)}
+
+    def _restore_nbrs(self, resume):
+        ref = np.asarray(resume["nbrs"]["reference_position"])
+        idx = np.asarray(resume["nbrs"]["idx"])
+        nb = self.search.allocate(jnp.asarray(ref) + jnp.asarray(self.search.origin, ref.dtype))
+        cl = int(resume["cell_list_capacity"])
+        return nb.set(idx=jnp.asarray(idx), reference_position=jnp.asarray(ref),
+                      max_occupancy=int(idx.shape[-1]),
+                      cell_list_capacity=None if cl < 0 else cl)
+
     def aux(self, state):
         """Density (re-summed at the current positions), pressure, h for output."""
         with neighbours.quiet():
@@ -229,7 +294,7 @@ class Simulation:
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
         dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
-        step = self.step0
+        step = self.first_step
         if writer and write_initial:
             writer(self.carry.state, self.aux(self.carry.state), self.t0, step)
         t_start = _time.perf_counter()

@@ -1,0 +1,217 @@
+"""Nothing lost: interrupted runs keep every completed frame, and ``--resume`` continues
+bitwise (float64, same machine) from the last frame."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxsph import output
+from jaxsph.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SOD = os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml")
+TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
+
+SOD_ARGS = ["--t-end", "0.02", "--set", "time.output_every=0.01"]
+TG_ARGS = ["--t-end", "0.02", "--set", "time.output_every=0.01", "--set", "block.0.dx=0.05",
+           "--set", 'scene.dtype="float64"']
+
+
+def _interrupt_after(monkeypatch, frames, signum=signal.SIGINT):
+    """Send ``signum`` to this process once ``frames`` frames are in the file."""
+    append = output.FrameWriter.append
+
+    def append_then_signal(self, **kw):
+        append(self, **kw)
+        if self.n_frames == frames:
+            os.kill(os.getpid(), signum)
+
+    monkeypatch.setattr(output.FrameWriter, "append", append_then_signal)
+
+
+def _final(path):
+    ck = output.read_checkpoint(path)
+    with h5py.File(path, "r") as f:
+        frames = {k: f[k][()] for k in ("time", "step", "position", "velocity", "density")}
+    return ck, frames
+
+
+def _assert_bitwise(a, b):
+    (cka, fa), (ckb, fb) = a, b
+    assert cka["step"] == ckb["step"]
+    np.testing.assert_array_equal(fa["step"], fb["step"])
+    np.testing.assert_array_equal(fa["time"], fb["time"])
+    for k in ("position", "velocity", "density"):
+        np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
+    assert sorted(cka["arrays"]) == sorted(ckb["arrays"])
+    for k in cka["arrays"]:  # the whole carry: state, rates, aux; the neighbour list
+        np.testing.assert_array_equal(cka["arrays"][k], ckb["arrays"][k], err_msg=k)
+
+
+CASES = {"sod_1d": (SOD, SOD_ARGS), "tg_2d": (TG, TG_ARGS)}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """One uninterrupted run per case, shared by the tests below."""
+    runs = {}
+
+    def get(name):
+        if name not in runs:
+            scene, args = CASES[name]
+            path = str(tmp_path_factory.mktemp(name) / "full.h5")
+            assert main(["run", scene, "--out", path, "--quiet", *args]) == 0
+            runs[name] = path
+        return runs[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", ["sod_1d", pytest.param("tg_2d", marks=pytest.mark.slow)])
+def test_interrupted_run_resumes_bitwise(tmp_path, monkeypatch, capsys, uninterrupted, name):
+    """Two frames of Sod (900 particles, all pairs) and of Taylor-Green (400, cell list),
+    float64: SIGINT after the first computed frame, then --resume; every stored frame and
+    the whole final carry equal the uninterrupted run's bit for bit."""
+    scene, args = CASES[name]
+    full, part = uninterrupted(name), str(tmp_path / "part.h5")
+    with monkeypatch.context() as m:
+        _interrupt_after(m, 2)  # the initial frame and one more
+        rc = main(["run", scene, "--out", part, "--quiet", *args])
+    assert rc == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("jaxsph: stopped by SIGINT after step "), err
+    assert f"2 frames kept in {part} (continue with --resume {part})" in err[-1]
+    assert len(output.read(part)["time"]) == 2
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert main(["run", scene, "--resume", part, "--quiet", *args]) == 0
+    _assert_bitwise(_final(full), _final(part))
+
+
+@pytest.mark.slow
+def test_resume_extends_a_finished_run_bitwise(tmp_path, uninterrupted):
+    """A Sod run to t = 0.01 resumed to t = 0.02 equals one run to 0.02 (t_end may grow)."""
+    part = str(tmp_path / "part.h5")
+    short = ["--t-end", "0.01"] + SOD_ARGS[2:]
+    assert main(["run", SOD, "--out", part, "--quiet", *short]) == 0
+    assert main(["run", SOD, "--resume", part, "--quiet", *SOD_ARGS]) == 0
+    _assert_bitwise(_final(uninterrupted("sod_1d")), _final(part))
+
+
+def test_resume_refuses_another_scene(tmp_path, capsys, uninterrupted):
+    part = str(tmp_path / "tg.h5")
+    with open(uninterrupted("tg_2d"), "rb") as src, open(part, "wb") as dst:
+        dst.write(src.read())
+    capsys.readouterr()
+    before = output.read(part)
+    rc = main(["run", TG, "--resume", part, "--quiet", *TG_ARGS, "--set", "sph.h_factor=1.4"])
+    assert rc == 2
+    assert capsys.readouterr().err.strip() == (
+        f"jaxsph: error: {part}: cannot resume: the file was written for another scene: "
+        f"sph.h_factor: 1.3 in the file, 1.4 here")
+    rc = main(["run", TG, "--resume", part, "--quiet", *TG_ARGS, "--set", "block.0.dx=0.1"])
+    assert rc == 2
+    assert capsys.readouterr().err.strip() == (
+        f"jaxsph: error: {part}: cannot resume: the file holds 400 particles, the scene 100")
+    rc = main(["run", TG, "--resume", str(tmp_path / "none.h5"), "--quiet", *TG_ARGS])
+    assert rc == 2
+    assert "cannot resume: not a jaxsph output file" in capsys.readouterr().err
+    rc = main(["run", TG, "--resume", part, "--quiet", *TG_ARGS])  # already complete
+    assert rc == 0
+    after = output.read(part)  # a refused resume leaves the file as it was
+    np.testing.assert_array_equal(before["position"], after["position"])
+
+
+# --- real signals to a real process ----------------------------------------------------
+LONG = """\
+[scene]
+name = "wave"
+dim = 1
+dtype = "float64"
+[domain]
+lo = [0.0]
+hi = [1.0]
+periodic = [true]
+[sph]
+smoothing = "variable"
+h_factor = 2.0
+integrator = "leapfrog"
+[eos]
+type = "gamma_law"
+[effects]
+artificial_viscosity = { alpha = 1.0, beta = 2.0 }
+energy = {}
+[[block]]
+lo = [0.0]
+hi = [1.0]
+dx = 0.02
+density = 1.0
+pressure = 1.0
+velocity = ["0.1*sin(2*pi*x)"]
+[time]
+t_end = 1000.0
+output_every = 0.01
+"""
+
+
+def _start(tmp_path):
+    scene = tmp_path / "wave.toml"
+    scene.write_text(LONG)
+    out = tmp_path / "wave.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxsph.cli", "run", str(scene), "--out",
+                             str(out), "--quiet"], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": ROOT})
+    return proc, out
+
+
+def _wait_frames(proc, out, n, timeout=120.0):
+    """Wait until the XDMF sidecar (rewritten after each flushed frame) lists n frames."""
+    xdmf = out.with_suffix(".xdmf")
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        assert proc.poll() is None, proc.stderr.read()
+        if xdmf.exists() and xdmf.read_text().count('GridType="Uniform"') >= n:
+            return
+        time.sleep(0.05)
+    proc.kill()
+    raise AssertionError("no frames in time")
+
+
+@pytest.mark.parametrize("signum,status", [
+    pytest.param(signal.SIGINT, 130, marks=pytest.mark.slow),  # in-process above
+    (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_signal_closes_the_file_with_every_frame(tmp_path, signum, status):
+    proc, out = _start(tmp_path)
+    _wait_frames(proc, out, 3)
+    proc.send_signal(signum)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == status, err
+    assert "Traceback" not in err
+    line = err.strip().splitlines()[-1]
+    d = output.read(out)
+    nf = len(d["time"])
+    assert nf >= 3
+    assert line.startswith(f"jaxsph: stopped by {signal.Signals(signum).name} after step "
+                           f"{d['step'][-1]} "), line
+    assert line.endswith(f"{nf} frames kept in {out} (continue with --resume {out})")
+    assert np.all(np.isfinite(d["position"])) and d["position"].shape[0] == nf
+    assert output.read_checkpoint(out)["step"] == d["step"][-1]
+
+
+def test_sigkill_leaves_every_completed_frame(tmp_path):
+    proc, out = _start(tmp_path)
+    _wait_frames(proc, out, 4)
+    proc.kill()
+    proc.communicate(timeout=60)
+    xdmf_frames = out.with_suffix(".xdmf").read_text().count('GridType="Uniform"')
+    d = output.read(out)
+    nf = len(d["time"])
+    assert nf >= xdmf_frames >= 4  # every frame the sidecar had seen flushed is there
+    assert d["position"].shape[0] == nf and np.all(np.isfinite(d["energy"]))
+    np.testing.assert_allclose(d["time"], 0.01 * np.arange(nf), rtol=1e-12)
+    ck = output.read_checkpoint(out)  # and a resume point for the last of them
+    assert ck["step"] == d["step"][-1]
