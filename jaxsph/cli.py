@@ -346,14 +346,17 @@ def _run(sc, args, t0) -> int:
             return interrupted(stops[0] if stops else signal.SIGINT)
         finally:
             writer.close()
+    ratio = (f"; largest dt / time-step limit {sim.stats.max_dt_ratio:.3g}"
+             if sim.check_dt else "")
     log(f"jaxsph: wrote {writer.n_frames} frames to {out} "
-        f"({sim.stats.steps} steps in {sim.stats.run_s:.2f} s)")
+        f"({sim.stats.steps} steps in {sim.stats.run_s:.2f} s{ratio})")
     return 0
 
 
 def _guard_options(sc, args) -> dict:
-    """Simulation keywords for the run-time guards chosen on the command line."""
-    return {}
+    """Simulation keywords for the run-time guards: the time-step re-check unless the
+    scene sets ``time.allow_dt_above_limit``; per-step checks with ``--debug``."""
+    return {"check_dt": not sc.allow_dt_above_limit, "debug": bool(args.debug)}
 
 
 if __name__ == "__main__":  # pragma: no cover

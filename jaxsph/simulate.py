@@ -37,9 +37,11 @@ __all__ = ["FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout"
            "Simulation", "describe_flags"]
 
 OVERFLOW, NONFINITE, SKIN, H_RANGE = 1, 2, 4, 8
+NEGATIVE_U = 64  # (16 and 32 left for the wall guards)
 FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
          SKIN: "particle moved more than half the skin within a block",
-         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)"}
+         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)",
+         NEGATIVE_U: "negative internal energy"}
 
 
 def describe_flags(flags: int) -> str:
@@ -60,6 +62,8 @@ def _state_flags(state: State, cfg: Config):
     if state.u is not None:
         bad = bad | ~jnp.all(jnp.isfinite(state.u))
     flags = jnp.where(bad, NONFINITE, 0).astype(jnp.uint8)
+    if state.u is not None:
+        flags = flags | jnp.where(jnp.any(state.u < 0), NEGATIVE_U, 0).astype(jnp.uint8)
     if state.h is not None:
         over = jnp.any((state.kind == 0) & (state.h >= cfg.h_max * (1.0 - 1e-6)))
         flags = flags | jnp.where(over, H_RANGE, 0).astype(jnp.uint8)
@@ -213,6 +217,7 @@ class RunStats:
     steps: int = 0
     reallocations: int = 0
     capacity: int = 0
+    max_dt_ratio: float = 0.0  # largest dt / (current time-step limit) seen (check_dt)
 
 
 class Simulation:
@@ -224,7 +229,17 @@ class Simulation:
 
     def __init__(self, cfg: Config, state: State, params: Params, *, t_frame: float,
                  n_frames: int, steps_per_frame: int, log: Callable = None,
-                 step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None):
+                 step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None,
+                 check_dt: bool = False, dt_tolerance: float = 0.0, debug: bool = False):
+        """``check_dt``: after every frame (every step with ``debug``) re-evaluate the
+        time-step criteria (:func:`jaxsph.timestep.limiting_particles`) for the current
+        flow and stop with a :class:`SimulationError` when dt exceeds the smallest
+        limit by more than the relative ``dt_tolerance``.  ``debug``: run one step per
+        compiled call (neighbour list checked every step) and read the guard flags
+        after each, so a failure is reported at the state right after the bad step."""
+        if debug:
+            cfg = cfg.replace(rebuild_every=1)
+        self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
         self.cfg, self.params = cfg, params
         self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
@@ -256,7 +271,8 @@ class Simulation:
 
     def _compile(self):
         t = _time.perf_counter()
-        chunk = make_chunk(self.cfg, self.search, self.spf // self.cfg.rebuild_every)
+        n_blocks = 1 if self.debug else self.spf // self.cfg.rebuild_every
+        chunk = make_chunk(self.cfg, self.search, n_blocks)
         with neighbours.quiet():
             self._chunk = jax.jit(chunk).lower(self.carry, self.nbrs, self.params,
                                                0).compile()
@@ -300,8 +316,7 @@ class Simulation:
         t_start = _time.perf_counter()
         frame = 0
         while frame < self.n_frames:
-            carry, nbrs, flags, first_bad = self._chunk(self.carry, self.nbrs, self.params,
-                                                        step)
+            carry, nbrs, flags, first_bad = self._advance(step, dt)
             flags = int(flags)
             if flags & OVERFLOW:
                 self._grow(self.carry.state)
@@ -330,6 +345,8 @@ class Simulation:
             t = self.t0 + (step - self.step0) * dt
             if writer:
                 writer(self.carry.state, self.aux(self.carry.state), t, step)
+            if self.check_dt:
+                self._check_dt(self.carry, dt, step)
             if progress:
                 el = _time.perf_counter() - t_start
                 rate = self.stats.steps / el if el > 0 else float("nan")
@@ -337,6 +354,40 @@ class Simulation:
                 progress(step, t, rate, eta)
         self.stats.run_s = _time.perf_counter() - t_start
         return self.carry.state
+
+    def _advance(self, step, dt):
+        """One frame: one compiled chunk, or (debug) spf one-step calls checked each."""
+        if not self.debug:
+            return self._chunk(self.carry, self.nbrs, self.params, step)
+        carry, nbrs = self.carry, self.nbrs
+        for i in range(self.spf):
+            carry, nbrs, flags, first_bad = self._chunk(carry, nbrs, self.params, step + i)
+            if int(flags):
+                break
+            if self.check_dt:
+                self._check_dt(carry, dt, step + i + 1)
+        return carry, nbrs, flags, first_bad
+
+    def _check_dt(self, carry, dt, step):
+        """Raise SimulationError if dt is above a time-step limit of ``carry``'s flow."""
+        from . import timestep
+        lim = timestep.limiting_particles(carry.state, self.params, carry.rates, carry.aux,
+                                          self.cfg)
+        crit = min(lim, key=lambda k: lim[k][0])
+        limit, i, qty = lim[crit]
+        self.stats.max_dt_ratio = max(self.stats.max_dt_ratio, dt / limit)
+        if not dt > limit * (1.0 + self.dt_tolerance):
+            return
+        t = self.t0 + (step - self.step0) * dt
+        pos = np.array2string(np.asarray(carry.state.x)[i], precision=4)
+        vmax = float(np.max(np.linalg.norm(np.asarray(carry.state.v), axis=1)))
+        nums = ", ".join(f"{q} = {v:.4g}" for q, v in qty.items())
+        raise SimulationError(
+            f"run stopped at step {step} (t = {t:.6g}): dt = {dt:.6g} is above the {crit} "
+            f"time-step limit {limit:.6g} of the current flow, set by particle #{i} at "
+            f"{pos} ({nums}; v_max = {vmax:.4g}); lower time.dt or time.cfl, or set "
+            f"time.allow_dt_above_limit = true. The last good frame is in the output.",
+            step=step, time=t, quantity=f"dt ({crit})", particles=(i,))
 
     def _grow(self, state):
         n = state.n
@@ -350,6 +401,9 @@ class Simulation:
         nb = self.search.allocate(state.x)
         occ = neighbours.occupancy(nb, n)
         cap = neighbours.rounded_capacity(occ, n, self.cfg.neighbour_format == "dense", 1.5)
+        # the overflow happened later in the chunk (a shock compressing the gas), so the
+        # start's occupancy can be below the old capacity: grow by 1.5x at least
+        cap = max(cap, int(math.ceil(1.5 * self.stats.capacity)))
         self.log(f"jaxsph: neighbour list overflowed (capacity {self.stats.capacity}, "
                  f"now {occ} in use); re-running the chunk with capacity {cap}")
         self.nbrs = neighbours.with_capacity(nb, cap, n)
@@ -362,7 +416,7 @@ class Simulation:
             bad |= ~np.all(np.isfinite(np.asarray(a)), axis=1)
         bad |= ~np.isfinite(np.asarray(state.rho)) | (np.asarray(state.rho) <= 0)
         if state.u is not None:
-            bad |= ~np.isfinite(np.asarray(state.u))
+            bad |= ~np.isfinite(np.asarray(state.u)) | (np.asarray(state.u) < 0)
         if state.h is not None:
             bad |= (np.asarray(state.kind) == 0) & (
                 np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))

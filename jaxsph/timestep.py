@@ -11,13 +11,15 @@ constants, ``mu`` dynamic viscosity, ``rho`` density.
 * Morris, Fox & Zhu 1997 (viscous diffusion): dt = 0.125 rho h^2 / mu.
 
 ``limits`` evaluates them for a state; the run uses the smallest, times ``cfl_factor``.
+``limiting_particles`` gives the same limits with the particle that sets each one, for
+the run-time re-check (:class:`jaxsph.simulate.Simulation`, ``check_dt``).
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["limits", "CRITERIA"]
+__all__ = ["limits", "limiting_particles", "CRITERIA"]
 
 CRITERIA = ("force", "cfl_viscous", "morris")
 
@@ -43,4 +45,39 @@ def limits(state, params, rates, aux, cfg) -> dict:
         out["morris"] = 0.125 * float(np.min(rho * h**2)) / float(params.mu)
     else:
         out["morris"] = float("inf")
+    return out
+
+
+def _per_particle(h, a, c, rho, alpha, beta, mu_max, mu):
+    """Each criterion's dt limit per particle (inf where it does not apply) and the
+    quantity behind it, as (limits array, {name: array}) pairs keyed by criterion."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        force = np.where(a > 0, 0.4 * np.sqrt(h / np.where(a > 0, a, 1.0)), np.inf)
+        den = c + 0.6 * (alpha * c + beta * mu_max)
+        cv = np.where(den > 0, 0.25 * h / np.where(den > 0, den, 1.0), np.inf)
+        morris = 0.125 * rho * h**2 / mu if mu > 0 else np.full_like(h, np.inf)
+    return {"force": (force, {"|dv/dt|": a, "h": h}),
+            "cfl_viscous": (cv, {"c": c, "h": h, "max mu_ij": np.full_like(h, mu_max)}),
+            "morris": (morris, {"rho": rho, "h": h})}
+
+
+def limiting_particles(state, params, rates, aux, cfg) -> dict:
+    """{criterion: (limit, particle index, {quantity: value})}: the same limits as
+    :func:`limits`, with the (fluid) particle that sets each one and the numbers
+    behind it (acceleration and h; sound speed, h and max mu_ij; density and h)."""
+    fluid = np.flatnonzero(np.asarray(state.kind) == 0)
+    av = "artificial_viscosity" in cfg.effects
+    mu = float(params.mu) if "physical_viscosity" in cfg.effects else 0.0
+    per = _per_particle(np.asarray(aux.h)[fluid],
+                        np.linalg.norm(np.asarray(rates.dv), axis=1)[fluid],
+                        np.asarray(aux.c)[fluid], np.asarray(aux.rho)[fluid],
+                        float(params.alpha) if av else 0.0, float(params.beta) if av else 0.0,
+                        float(aux.mu_max), mu)
+    out = {}
+    for name, (lim, qty) in per.items():
+        if lim.size == 0 or not np.any(np.isfinite(lim)):
+            out[name] = (float("inf"), None, {})
+            continue
+        k = int(np.argmin(lim))
+        out[name] = (float(lim[k]), int(fluid[k]), {q: float(v[k]) for q, v in qty.items()})
     return out
