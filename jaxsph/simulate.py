@@ -38,10 +38,12 @@ __all__ = ["FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout"
            "Simulation", "describe_flags"]
 
 OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING = 1, 2, 4, 8, 16
+NEGATIVE_U = 64  # (32 left free)
 FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
          SKIN: "particle moved more than half the skin within a block",
          H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)",
-         CROSSING: "fluid particle crossed a wall"}
+         CROSSING: "fluid particle crossed a wall",
+         NEGATIVE_U: "negative internal energy"}
 
 
 def describe_flags(flags: int) -> str:
@@ -65,6 +67,8 @@ def _state_flags(state: State, cfg: Config):
     if cfg.no_go:
         crossed = jnp.any(walls.crossing_mask(state.x, state.kind, cfg))
         flags = flags | jnp.where(crossed, CROSSING, 0).astype(jnp.uint8)
+    if state.u is not None:
+        flags = flags | jnp.where(jnp.any(state.u < 0), NEGATIVE_U, 0).astype(jnp.uint8)
     if state.h is not None:
         over = jnp.any((state.kind == 0) & (state.h >= cfg.h_max * (1.0 - 1e-6)))
         flags = flags | jnp.where(over, H_RANGE, 0).astype(jnp.uint8)
@@ -170,6 +174,38 @@ def make_rollout(cfg: Config, search, n_steps: int, *, checkpoint: str = "block"
     return rollout
 
 
+def _leaf_name(path) -> str:
+    return ".".join(str(getattr(k, "name", getattr(k, "key", getattr(k, "idx", k))))
+                    for k in path)
+
+
+def carry_arrays(carry: Carry) -> dict:
+    """{'state.x': array, 'rates.dv': array, ...}: every leaf of the carry, as NumPy."""
+    leaves, _ = jax.tree_util.tree_flatten_with_path(carry)
+    return {_leaf_name(p): np.asarray(v) for p, v in leaves}
+
+
+def carry_from_arrays(template: Carry, arrays: dict) -> Carry:
+    """The carry with ``template``'s structure and the leaves stored in ``arrays``
+    (names as :func:`carry_arrays` gives them; shapes and dtypes must match)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(template)
+    out = []
+    for path, leaf in leaves:
+        name = _leaf_name(path)
+        if name not in arrays:
+            raise ValueError(f"the checkpoint has no {name!r}")
+        a = np.asarray(arrays[name])
+        if a.shape != leaf.shape or a.dtype != leaf.dtype:
+            raise ValueError(f"checkpoint {name!r} is {a.dtype}{list(a.shape)}, the scene "
+                             f"needs {leaf.dtype}{list(leaf.shape)}")
+        out.append(jnp.asarray(a))
+    extra = set(arrays) - {_leaf_name(p) for p, _ in leaves}
+    if extra:
+        raise ValueError(f"the checkpoint holds fields this scene does not have: "
+                         f"{sorted(extra)}")
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
 def plan_steps(t_frame: float, dt_max: float, k: int) -> tuple[int, int, float]:
     """Steps per frame (a multiple of k), the block length and dt <= dt_max."""
     n = max(1, math.ceil(t_frame / dt_max * (1 - 1e-12)))
@@ -187,6 +223,7 @@ class RunStats:
     reallocations: int = 0
     capacity: int = 0
     crossings: int = 0  # fluid particles found inside a wall (the run stops at the first)
+    max_dt_ratio: float = 0.0  # largest dt / (current time-step limit) seen (check_dt)
 
 
 class Simulation:
@@ -198,33 +235,77 @@ class Simulation:
 
     def __init__(self, cfg: Config, state: State, params: Params, *, t_frame: float,
                  n_frames: int, steps_per_frame: int, log: Callable = None,
-                 step0: int = 0, t0: float = 0.0):
+                 step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None,
+                 check_dt: bool = False, dt_tolerance: float = 0.0, debug: bool = False):
+        """``check_dt``: after every frame (every step with ``debug``) re-evaluate the
+        time-step criteria (:func:`jaxsph.timestep.limiting_particles`) for the current
+        flow and stop with a :class:`SimulationError` when dt exceeds the smallest
+        limit by more than the relative ``dt_tolerance``.  ``debug``: run one step per
+        compiled call (neighbour list checked every step) and read the guard flags
+        after each, so a failure is reported at the state right after the bad step."""
+        if debug:
+            cfg = cfg.replace(rebuild_every=1)
+        self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
         self.cfg, self.params = cfg, params
         self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self._cap_mult = 1.25
-        self.search = neighbours.make(cfg)
+        self.first_step = step0
+        if resume is not None:  # see checkpoint()
+            self._cap_mult = float(resume["capacity_multiplier"])
+            self.cfg = cfg = cfg.replace(rebuild_every=int(resume["rebuild_every"]))
+            self.first_step = int(resume["step"])
+        self.search = neighbours.make(cfg, capacity_multiplier=self._cap_mult)
         self.stats = RunStats()
         self.step0, self.t0 = step0, t0
         self._init_fn, _, self._rhs = make_step(cfg)
         n = state.n
-        nb = self.search.allocate(state.x)
-        cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
-                                          cfg.neighbour_format == "dense")
-        self.nbrs = neighbours.with_capacity(nb, cap, n)
-        self.stats.capacity = cap
+        if resume is None:
+            nb = self.search.allocate(state.x)
+            cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
+                                              cfg.neighbour_format == "dense")
+            self.nbrs = neighbours.with_capacity(nb, cap, n)
+        else:
+            self.nbrs = self._restore_nbrs(resume)
+        self.stats.capacity = int(self.nbrs.idx.shape[-1])
         with neighbours.quiet():
             self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
+        if resume is not None:
+            self.carry = carry_from_arrays(self.carry, resume["carry"])
         self._compile()
         self._diag = jax.jit(lambda s, p, idx: self._rhs(s, p, idx)[1])
 
     def _compile(self):
         t = _time.perf_counter()
-        chunk = make_chunk(self.cfg, self.search, self.spf // self.cfg.rebuild_every)
+        n_blocks = 1 if self.debug else self.spf // self.cfg.rebuild_every
+        chunk = make_chunk(self.cfg, self.search, n_blocks)
         with neighbours.quiet():
             self._chunk = jax.jit(chunk).lower(self.carry, self.nbrs, self.params,
                                                0).compile()
         self.stats.compile_s += _time.perf_counter() - t
+
+    def checkpoint(self) -> dict:
+        """What a bitwise resume needs besides the scene: every leaf of the carry (the
+        leapfrog rates, the lagged density behind variable h, ...), the neighbour list
+        as built (indices, reference positions, capacities: a fresh build would sum the
+        same pairs in another order) and the run-time choices (rebuild interval,
+        capacity multiplier), plus the step reached.  Plain NumPy / Python values."""
+        cl = self.nbrs.cell_list_capacity
+        return {"carry": carry_arrays(self.carry),
+                "nbrs": {"idx": np.asarray(self.nbrs.idx),
+                         "reference_position": np.asarray(self.nbrs.reference_position)},
+                "rebuild_every": int(self.cfg.rebuild_every),
+                "capacity_multiplier": float(self._cap_mult),
+                "cell_list_capacity": -1 if cl is None else int(cl)}
+
+    def _restore_nbrs(self, resume):
+        ref = np.asarray(resume["nbrs"]["reference_position"])
+        idx = np.asarray(resume["nbrs"]["idx"])
+        nb = self.search.allocate(jnp.asarray(ref) + jnp.asarray(self.search.origin, ref.dtype))
+        cl = int(resume["cell_list_capacity"])
+        return nb.set(idx=jnp.asarray(idx), reference_position=jnp.asarray(ref),
+                      max_occupancy=int(idx.shape[-1]),
+                      cell_list_capacity=None if cl < 0 else cl)
 
     def aux(self, state):
         """Density (re-summed at the current positions), pressure, h for output."""
@@ -235,14 +316,13 @@ class Simulation:
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
         dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
-        step = self.step0
+        step = self.first_step
         if writer and write_initial:
             writer(self.carry.state, self.aux(self.carry.state), self.t0, step)
         t_start = _time.perf_counter()
         frame = 0
         while frame < self.n_frames:
-            carry, nbrs, flags, first_bad = self._chunk(self.carry, self.nbrs, self.params,
-                                                        step)
+            carry, nbrs, flags, first_bad = self._advance(step, dt)
             flags = int(flags)
             if flags & OVERFLOW:
                 self._grow(self.carry.state)
@@ -271,6 +351,8 @@ class Simulation:
             t = self.t0 + (step - self.step0) * dt
             if writer:
                 writer(self.carry.state, self.aux(self.carry.state), t, step)
+            if self.check_dt:
+                self._check_dt(self.carry, dt, step)
             if progress:
                 el = _time.perf_counter() - t_start
                 rate = self.stats.steps / el if el > 0 else float("nan")
@@ -278,6 +360,40 @@ class Simulation:
                 progress(step, t, rate, eta)
         self.stats.run_s = _time.perf_counter() - t_start
         return self.carry.state
+
+    def _advance(self, step, dt):
+        """One frame: one compiled chunk, or (debug) spf one-step calls checked each."""
+        if not self.debug:
+            return self._chunk(self.carry, self.nbrs, self.params, step)
+        carry, nbrs = self.carry, self.nbrs
+        for i in range(self.spf):
+            carry, nbrs, flags, first_bad = self._chunk(carry, nbrs, self.params, step + i)
+            if int(flags):
+                break
+            if self.check_dt:
+                self._check_dt(carry, dt, step + i + 1)
+        return carry, nbrs, flags, first_bad
+
+    def _check_dt(self, carry, dt, step):
+        """Raise SimulationError if dt is above a time-step limit of ``carry``'s flow."""
+        from . import timestep
+        lim = timestep.limiting_particles(carry.state, self.params, carry.rates, carry.aux,
+                                          self.cfg)
+        crit = min(lim, key=lambda k: lim[k][0])
+        limit, i, qty = lim[crit]
+        self.stats.max_dt_ratio = max(self.stats.max_dt_ratio, dt / limit)
+        if not dt > limit * (1.0 + self.dt_tolerance):
+            return
+        t = self.t0 + (step - self.step0) * dt
+        pos = np.array2string(np.asarray(carry.state.x)[i], precision=4)
+        vmax = float(np.max(np.linalg.norm(np.asarray(carry.state.v), axis=1)))
+        nums = ", ".join(f"{q} = {v:.4g}" for q, v in qty.items())
+        raise SimulationError(
+            f"run stopped at step {step} (t = {t:.6g}): dt = {dt:.6g} is above the {crit} "
+            f"time-step limit {limit:.6g} of the current flow, set by particle #{i} at "
+            f"{pos} ({nums}; v_max = {vmax:.4g}); lower time.dt or time.cfl, or set "
+            f"time.allow_dt_above_limit = true. The last good frame is in the output.",
+            step=step, time=t, quantity=f"dt ({crit})", particles=(i,))
 
     def _grow(self, state):
         n = state.n
@@ -291,6 +407,9 @@ class Simulation:
         nb = self.search.allocate(state.x)
         occ = neighbours.occupancy(nb, n)
         cap = neighbours.rounded_capacity(occ, n, self.cfg.neighbour_format == "dense", 1.5)
+        # the overflow happened later in the chunk (a shock compressing the gas), so the
+        # start's occupancy can be below the old capacity: grow by 1.5x at least
+        cap = max(cap, int(math.ceil(1.5 * self.stats.capacity)))
         self.log(f"jaxsph: neighbour list overflowed (capacity {self.stats.capacity}, "
                  f"now {occ} in use); re-running the chunk with capacity {cap}")
         self.nbrs = neighbours.with_capacity(nb, cap, n)
@@ -303,7 +422,7 @@ class Simulation:
             bad |= ~np.all(np.isfinite(np.asarray(a)), axis=1)
         bad |= ~np.isfinite(np.asarray(state.rho)) | (np.asarray(state.rho) <= 0)
         if state.u is not None:
-            bad |= ~np.isfinite(np.asarray(state.u))
+            bad |= ~np.isfinite(np.asarray(state.u)) | (np.asarray(state.u) < 0)
         if state.h is not None:
             bad |= (np.asarray(state.kind) == 0) & (
                 np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))
