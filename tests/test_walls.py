@@ -1,0 +1,248 @@
+"""Wall treatments against their defining formulas and against explicit references."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsph import neighbours, walls
+from jaxsph.kernels import get as get_kernel
+from jaxsph.rhs import make_rhs
+from jaxsph.scene import SceneError, loads
+from jaxsph.simulate import SimulationError, Simulation
+from jaxsph.state import Config, Params, State
+
+jax.config.update("jax_enable_x64", True)
+
+
+def _rhs(st, cfg, prm):
+    search = neighbours.make(cfg, warn=False)
+    nb = search.allocate(st.x)
+    return jax.jit(make_rhs(cfg))(st, prm, nb.idx)
+
+
+def _lattice(nx, ny, dx, y0=0.0):
+    g = np.stack(np.meshgrid((np.arange(nx) + 0.5) * dx, y0 + (np.arange(ny) + 0.5) * dx,
+                             indexing="ij"), -1).reshape(-1, 2)
+    return g
+
+
+def test_adami_pressure_is_exact_for_a_hydrostatic_field():
+    """p_w = sum_f W (p_f + rho_f g.x_wf) / sum_f W reproduces p = rho0 g (H - y) at the
+    wall particles exactly when the fluid holds that linear field (Adami et al. 2012)."""
+    dx, H, g, rho0 = 0.1, 1.0, 9.81, 1000.0
+    xf = _lattice(10, 10, dx)
+    xw = _lattice(10, 3, dx, y0=-0.3)
+    x = np.concatenate([xf, xw])
+    n = len(x)
+    kind = np.r_[np.zeros(len(xf), np.int32), np.ones(len(xw), np.int32)]
+    # fluid density from Tait so that p_f = rho0 g (H - y) exactly
+    c0, gam = 200.0, 7.0  # rho_f within 0.03% of rho0
+    B = c0**2 * rho0 / gam
+    pf = rho0 * g * (H - xf[:, 1])
+    rhof = rho0 * (1 + pf / B) ** (1 / gam)
+    rho = np.r_[rhof, np.full(len(xw), rho0)]
+    st = State(x=jnp.asarray(x), v=jnp.zeros((n, 2)), rho=jnp.asarray(rho),
+               m=jnp.full(n, rho0 * dx * dx), kind=jnp.asarray(kind))
+    cfg = Config(dim=2, lo=(0.0, -0.3), hi=(1.0, 1.0), periodic=(True, False), dx=dx,
+                 h_max=1.3 * dx, kernel="quintic_spline", density="continuity",
+                 effects=("continuity", "pressure", "gravity"), skin=0.03, dtype="float64",
+                 has_walls=True, walls=(walls.WallModel("dummy", "adami", "zero"),))
+    prm = Params.create(2, jnp.float64, c0=c0, rho0=rho0, gamma=gam, gravity=[0.0, -g])
+    _, aux = _rhs(st, cfg, prm)
+    # the loop reference: the same sums written out for each wall particle, with rho_f
+    kern = get_kernel("quintic_spline")
+    h = 1.3 * dx
+    for w in range(len(xf), n, 7):
+        d = x[w] - xf
+        d[:, 0] -= np.round(d[:, 0])  # periodic in x, box length 1
+        r = np.linalg.norm(d, axis=1)
+        W = np.asarray(kern.w(r, h, 2))
+        ref = np.sum(W * (pf + rhof * (-g) * d[:, 1])) / np.sum(W)
+        assert float(aux.p[w]) == pytest.approx(ref, rel=1e-12)
+    # and the linear field is reproduced at every wall particle with fluid in reach
+    sel = np.asarray(aux.p)[len(xf):] != 0
+    # rho_f (Tait) differs from rho0 by O(p/(7B)) = 3e-4: agreement to that order
+    np.testing.assert_allclose(np.asarray(aux.p)[len(xf):][sel],
+                               rho0 * g * (H - xw[sel, 1]), rtol=5e-4)
+
+
+def test_adami_velocity_is_twice_the_wall_velocity_minus_the_shepard_mean():
+    dx = 0.1
+    xf = _lattice(10, 6, dx)
+    xw = _lattice(10, 3, dx, y0=-0.3)
+    x = np.concatenate([xf, xw])
+    n = len(x)
+    vw = np.array([0.3, 0.0])
+    v = np.r_[np.stack([xf[:, 1] ** 2, 0.1 * xf[:, 0]], 1), np.tile(vw, (len(xw), 1))]
+    kind = np.r_[np.zeros(len(xf), np.int32), np.ones(len(xw), np.int32)]
+    st = State(x=jnp.asarray(x), v=jnp.asarray(v), rho=jnp.ones(n), m=jnp.full(n, dx * dx),
+               kind=jnp.asarray(kind))
+    cfg = Config(dim=2, lo=(0.0, -0.3), hi=(1.0, 0.6), periodic=(True, False), dx=dx,
+                 h_max=1.3 * dx, kernel="cubic_spline", density="continuity",
+                 effects=("continuity", "pressure"), skin=0.03, dtype="float64",
+                 has_walls=True, walls=(walls.WallModel("dummy", "evolved", "adami"),))
+    prm = Params.create(2, jnp.float64, c0=1.0, rho0=1.0)
+    search = neighbours.make(cfg, warn=False)
+    nb = search.allocate(st.x)
+    from jaxsph.pairs import Pairs
+    from jaxsph.smoothing import pair_kernel
+    pairs = Pairs.build(st.x, nb.idx, cfg)
+    w, _ = pair_kernel(get_kernel(cfg.kernel), pairs.r, 0.13, 0.13, cfg)
+    _, _, v_visc = walls.adami_fields(pairs, w, st, st.rho, st.rho, prm, cfg,
+                                      __import__("jaxsph.eos", fromlist=["get"]).get("tait"))
+    kern = get_kernel("cubic_spline")
+    for k in range(len(xf), n, 5):
+        d = x[k] - xf
+        d[:, 0] -= np.round(d[:, 0])
+        W = np.asarray(kern.w(np.linalg.norm(d, axis=1), 0.13, 2))
+        if W.sum() == 0:
+            np.testing.assert_allclose(np.asarray(v_visc[k]), vw)
+            continue
+        vt = (W[:, None] * v[: len(xf)]).sum(0) / W.sum()
+        np.testing.assert_allclose(np.asarray(v_visc[k]), 2 * vw - vt, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(v_visc[: len(xf)]), v[: len(xf)])
+
+
+@pytest.mark.parametrize("slip", ["no_slip", "free_slip"])
+@pytest.mark.parametrize("density", ["summation", "continuity"])
+def test_ghost_images_equal_explicit_mirror_particles(slip, density):
+    """Ghost passes over the neighbour list give the same rates on the fluid as an
+    explicit copy of every fluid particle mirrored across the wall (y = 0)."""
+    rng = np.random.default_rng(3)
+    dx = 0.05
+    xf = _lattice(20, 8, dx) + rng.uniform(-0.15, 0.15, (160, 2)) * dx
+    xf[:, 1] = np.abs(xf[:, 1])  # all on the fluid side
+    n = len(xf)
+    vf = rng.normal(size=(n, 2))
+    rho = 1.0 + 0.01 * rng.normal(size=n)
+    effects = (("continuity",) if density == "continuity" else ()) + (
+        "pressure", "artificial_viscosity", "physical_viscosity")
+    base = dict(dim=2, lo=(0.0, -0.5), hi=(1.0, 0.5), periodic=(True, False), dx=dx,
+                h_max=1.3 * dx, kernel="quintic_spline", density=density, effects=effects,
+                skin=0.02, dtype="float64", neighbour_format="sparse")
+    prm = Params.create(2, jnp.float64, c0=10.0, rho0=1.0, mu=0.01, alpha=0.5, beta=0.5)
+    st = State(x=jnp.asarray(xf), v=jnp.asarray(vf), rho=jnp.asarray(rho),
+               m=jnp.full(n, dx * dx), kind=jnp.zeros(n, jnp.int32))
+    ghost = walls.Ghost(axis=1, at=0.0, side=1, slip=slip)
+    r_g, aux_g = _rhs(st, Config(**base, ghosts=(ghost,)), prm)
+    xm = xf * np.array([1.0, -1.0])
+    vm = -vf if slip == "no_slip" else vf * np.array([1.0, -1.0])
+    st2 = State(x=jnp.asarray(np.r_[xf, xm]), v=jnp.asarray(np.r_[vf, vm]),
+                rho=jnp.asarray(np.r_[rho, rho]), m=jnp.full(2 * n, dx * dx),
+                kind=jnp.zeros(2 * n, jnp.int32))
+    r_e, aux_e = _rhs(st2, Config(**base), prm)
+    np.testing.assert_allclose(np.asarray(aux_g.rho), np.asarray(aux_e.rho)[:n], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(r_g.dv), np.asarray(r_e.dv)[:n], rtol=1e-9,
+                               atol=1e-9 * np.abs(np.asarray(r_e.dv)).max())
+    if density == "continuity":
+        np.testing.assert_allclose(np.asarray(r_g.drho), np.asarray(r_e.drho)[:n],
+                                   rtol=1e-9, atol=1e-9 * np.abs(np.asarray(r_e.drho)).max())
+
+
+def test_repulsive_force_is_monaghans_formula():
+    """dv_i = D [(r0/r)^12 - (r0/r)^4] x_ij / r^2 from a boundary particle within r0,
+    nothing beyond r0, and no SPH coupling to the boundary particle."""
+    D, r0 = 2.0, 0.1
+    for r in (0.06, 0.09, 0.11):
+        x = np.array([[0.5, 0.5 + r], [0.5, 0.5]])
+        st = State(x=jnp.asarray(x), v=jnp.zeros((2, 2)), rho=jnp.ones(2), m=jnp.full(2, 0.01),
+                   kind=jnp.asarray([0, 1], jnp.int32))
+        cfg = Config(dim=2, lo=(0.0, 0.0), hi=(1.0, 1.0), periodic=(False, False), dx=0.1,
+                     h_max=0.13, effects=("pressure", "wall_repulsion"), skin=0.03,
+                     dtype="float64", has_walls=True, density="continuity",
+                     walls=(walls.WallModel("repulsive"),))
+        prm = Params.create(2, jnp.float64, wall_D=D, wall_r0=r0, c0=1.0, rho0=1.0)
+        r_, _ = _rhs(st, cfg, prm)
+        q = r0 / r
+        expect = D * (q**12 - q**4) / r**2 * r if r < r0 else 0.0
+        np.testing.assert_allclose(np.asarray(r_.dv[0]), [0.0, expect], rtol=1e-12,
+                                   atol=1e-14)
+
+
+TANK = """
+[scene]
+dim = 2
+[domain]
+lo = [-0.1, -0.1]
+hi = [1.1, 1.0]
+[sph]
+density = "continuity"
+integrator = "leapfrog"
+[eos]
+type = "tait"
+rho0 = 1.0
+c0 = 10.0
+[effects]
+{effects}
+[[block]]
+lo = [0.3, 0.2]
+hi = [0.6, 0.5]
+dx = 0.05
+density = 1.0
+velocity = [0.0, {vy}]
+{walls}
+[time]
+t_end = 0.2
+dt = 5e-4
+"""
+
+FRAME = """
+[[block]]
+kind = "wall"
+shape = "frame"
+lo = [0.0, 0.0]
+hi = [1.0, 0.8]
+dx = 0.05
+density = 1.0
+layers = {layers}
+{extra}
+"""
+
+
+def test_a_particle_through_a_wall_stops_the_run_with_its_index():
+    """No pressure coupling to the wall particles' far side: particles thrown at the floor
+    at 10 m/s must either be stopped by the wall or reported; here (no wall model force
+    beyond the dummy particles' pressure, dt large) they go through and the run says so."""
+    sc = loads(TANK.format(effects="", vy=-10.0, walls=FRAME.format(layers=3, extra="")),
+               file="thrown.toml")
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    with pytest.raises(SimulationError, match=r"crossed a wall; \d+ particle\(s\): #\d+") as e:
+        sim.run()
+    assert sim.stats.crossings > 0
+    assert e.value.time < 0.2
+
+
+@pytest.mark.parametrize("walls_text, match", [
+    (FRAME.format(layers=1, extra=""), r"block\[1\].layers: 1 rows of dummy particles"),
+    (FRAME.format(layers=3, extra='boundary = "ghost"'),
+     r"block\[1\].boundary: unknown value 'ghost'.*allowed: dummy, repulsive"),
+    (FRAME.format(layers=3, extra='wall_pressure = "adamy"'),
+     r"did you mean 'adami'"),
+    (FRAME.format(layers=3, extra='boundary = "repulsive"\nwall_velocity = "adami"'),
+     r"wall_pressure and wall_velocity are for dummy walls"),
+    ('[[ghost]]\nside = "bottom"\nat = 0.3', r"fluid particle\(s\) inside a wall"),
+    ('[[ghost]]\nside = "botom"', r"ghost\[0\].side: unknown value 'botom' \(did you mean 'bottom'\?\)"),
+    ('[[ghost]]\nside = "bottom"\nvelocity = [0.0, 1.0]', r"moves only along itself"),
+    ('[[block]]\nkind = "wall"\nlo = [0.41, 0.0]\nhi = [0.51, 0.3]\ndx = 0.05\ndensity = 1.0',
+     r"block\[0\]: \d+ fluid particle\(s\) inside a wall"),
+])
+def test_bad_walls(walls_text, match):
+    with pytest.raises(SceneError, match=match):
+        loads(TANK.format(effects="", vy=0.0, walls=walls_text), file="walls.toml")
+
+
+def test_fluid_blocks_have_no_boundary_model():
+    text = TANK.format(effects="", vy=0.0, walls="").replace(
+        "velocity = [0.0, 0.0]", 'velocity = [0.0, 0.0]\nboundary = "dummy"')
+    with pytest.raises(SceneError, match=r"block\[0\].boundary: only wall blocks"):
+        loads(text, file="walls.toml")
+
+
+def test_ghost_on_a_periodic_axis_is_refused():
+    text = TANK.format(effects="", vy=0.0, walls='[[ghost]]\nside = "left"').replace(
+        "hi = [1.1, 1.0]", "hi = [1.1, 1.0]\nperiodic = [true, false]")
+    with pytest.raises(SceneError, match=r"ghost\[0\].side: axis 0 is periodic"):
+        loads(text, file="walls.toml")
