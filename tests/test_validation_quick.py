@@ -1,42 +1,39 @@
-"""Shock tube and Taylor-Green against their exact solutions (quick versions)."""
-import numpy as np
+"""The validation report's quick versions, with its tolerances asserted.
+
+Each case is a function in ``benchmarks/validate.py`` (the same runs and metrics as the
+full report, shorter); a row with a tolerance must pass.  The tolerances are the
+issue's targets, not fitted to the results:
+
+* Sod (900 particles, h = 2 m/rho): L1(rho) <= 1.5e-3 (measured 1.33e-3).
+* Sod, Liu & Liu set-up (400 particles): L1(rho) <= 0.011 (measured 1.06e-2).
+* Poiseuille and Couette, 40 across, Adami walls: max error <= 1% of the peak velocity
+  at t = 0.0225, 0.045, 0.1125, 0.225 s.
+* Taylor-Green: u_max within 1% up to t = 0.1 without regularisation; within 5% at
+  t = 1 with shifting.
+* Hydrostatic tank: bottom pressure within 1% (second half of a 0.5 s run).
+* Dam break 2D: mean |Z - Z_MM| <= 0.35 over T in [0.5, 3] with the front ahead, and
+  <= 0.08 after the best time shift in [0, 0.3].
+"""
+import importlib.util
+import os
+
 import pytest
 
-from jaxsph.exact import sample, taylor_green_umax
-from jaxsph.scene import load
-from jaxsph.simulate import Simulation
+HERE = os.path.dirname(os.path.abspath(__file__))
+_spec = importlib.util.spec_from_file_location(
+    "validate", os.path.join(HERE, "..", "benchmarks", "validate.py"))
+validate = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(validate)
+
+QUICK = ["sod", "sod_liu_liu", "poiseuille", "couette", "taylor_green",
+         "taylor_green_shifting", "hydrostatic", "dam_break_2d"]
 
 
-def _run(path, overrides=(), t_end=None):
-    sc = load(path, overrides, t_end=t_end)
-    frames = []
-    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
-                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
-    sim.run(writer=lambda s, aux, t, step: frames.append((t, s, aux)))
-    return sc, frames
-
-
-def test_sod_density_l1():
-    """Sod at 900 particles, variable h = 2 m/rho, leapfrog: L1(rho) within |x| < 0.35.
-    Tolerance 1.5e-3 (issue target; measured 1.33e-3).  The exact solution is the
-    project's Riemann solver (p* = 0.30313, u* = 0.92745, tested in test_exact)."""
-    sc, frames = _run("cases/sod_shock_tube_1d.toml")
-    t, s, aux = frames[-1]
-    assert t == pytest.approx(0.2)
-    x = np.asarray(s.x)[:, 0]
-    f = (np.asarray(s.kind) == 0) & (np.abs(x) < 0.35)
-    ex = sample((1.0, 0.0, 1.0), (0.125, 0.0, 0.1), x[f], t, gamma=1.4)
-    l1_rho = np.mean(np.abs(np.asarray(aux.rho)[f] - ex["rho"]))
-    l1_u = np.mean(np.abs(np.asarray(s.v)[f, 0] - ex["u"]))
-    assert l1_rho < 1.5e-3, l1_rho
-    assert l1_u < 4e-3, l1_u
-    assert np.all(np.asarray(s.u) > 0)
-
-
-def test_taylor_green_umax_early():
-    """Re = 100, 50x50, quintic spline h = 1.3 dx: u_max within 1% of exp(-8 pi^2 t/Re)
-    up to t = 0.1 (without any particle regularisation)."""
-    sc, frames = _run("cases/taylor_green_2d.toml", ["time.output_every=0.02"], t_end=0.1)
-    for t, s, aux in frames[1:]:
-        umax = np.max(np.linalg.norm(np.asarray(s.v), axis=1))
-        assert abs(umax / taylor_green_umax(t) - 1.0) < 0.01, (t, umax)
+@pytest.mark.parametrize("name", QUICK)
+def test_quick_validation(name):
+    rows = validate.REGISTRY[name](True, None)
+    assert rows, name
+    checked = [r for r in rows if r["passed"] is not None]
+    assert checked, f"{name}: no row with a tolerance"
+    bad = [r for r in checked if not r["passed"]]
+    assert not bad, validate.table(bad)
