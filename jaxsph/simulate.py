@@ -33,13 +33,17 @@ from .pairs import displacement_fn
 from .rhs import make_rhs
 from .state import Config, Params, State
 
-__all__ = ["FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
+__all__ = ["CHECKPOINTS", "FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
            "Simulation", "describe_flags"]
 
 OVERFLOW, NONFINITE, SKIN, H_RANGE = 1, 2, 4, 8
 FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
          SKIN: "particle moved more than half the skin within a block",
          H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)"}
+
+
+#: reverse-mode memory schemes of :func:`make_chunk` / :func:`make_rollout`
+CHECKPOINTS = ("none", "step", "block", "nested")
 
 
 def describe_flags(flags: int) -> str:
@@ -101,8 +105,13 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none"):
     """chunk(carry, nbrs, params, step0) -> (carry, nbrs, flags, first_bad_step).
 
     ``n_blocks`` blocks of ``cfg.rebuild_every`` steps.  ``checkpoint``: 'none',
-    'step' (remat every step), 'block' (remat every block) for reverse mode.
+    'step' (remat every step), 'block' (remat every block) or 'nested' (an outer scan
+    over groups of ~sqrt(n_blocks) blocks, each group and each block remat'ed: reverse
+    mode stores ~2 sqrt(n_blocks) carries instead of n_blocks, for one extra forward
+    pass; Griewank & Walther 2008, ch. 12) for reverse mode.
     """
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint={checkpoint!r}; choose one of {CHECKPOINTS}")
     _, step, _ = make_step(cfg)
     k = cfg.rebuild_every
     disp = displacement_fn(cfg)
@@ -134,13 +143,28 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none"):
             first_bad = jnp.where((ov != 0) & (first_bad < 0), n - k, first_bad)
             return (carry, nbrs, flags, first_bad, n), None
 
-        blk = jax.checkpoint(block) if checkpoint == "block" else block
+        blk = jax.checkpoint(block) if checkpoint in ("block", "nested") else block
         init = (carry, nbrs, jnp.zeros((), jnp.uint8), jnp.asarray(-1, jnp.int32),
                 jnp.asarray(step0, jnp.int32))
-        (carry, nbrs, flags, first_bad, _), _ = lax.scan(blk, init, None, length=n_blocks)
+        if checkpoint == "nested":
+            c = _nested_scan(blk, init, n_blocks)
+        else:
+            c, _ = lax.scan(blk, init, None, length=n_blocks)
+        carry, nbrs, flags, first_bad, _ = c
         return carry, nbrs, flags, first_bad
 
     return chunk
+
+
+def _nested_scan(body, init, n: int):
+    """``lax.scan(body, init, length=n)`` as an outer scan over n // g remat'ed groups of
+    g = round(sqrt(n)) steps, then the n % g remaining ones."""
+    g = max(1, int(round(math.sqrt(n))))
+    group = jax.checkpoint(lambda c, _: (lax.scan(body, c, None, length=g)[0], None))
+    c, _ = lax.scan(group, init, None, length=n // g)
+    if n % g:
+        c, _ = lax.scan(body, c, None, length=n % g)
+    return c
 
 
 def make_rollout(cfg: Config, search, n_steps: int, *, checkpoint: str = "block"):

@@ -1,0 +1,163 @@
+r"""Observables: what a model run is compared with.
+
+Every observable is built by a factory and is a pure function
+``obs(traj, params) -> array`` of a :class:`inverse.model.Trajectory` (states at the
+frame times), differentiable in both.
+
+* :func:`interpolate` -- SPH interpolation of a particle field at points, with the
+  Shepard normalisation (Shepard 1968; Monaghan 2005, sec. 2)
+
+  .. math:: A(\mathbf r) = \frac{\sum_j (m_j/\rho_j) A_j W(|\mathbf r - \mathbf r_j|, h_j)}
+                               {\sum_j (m_j/\rho_j) W(|\mathbf r - \mathbf r_j|, h_j)}
+
+  over fluid particles (the minimum image on periodic axes), h_j the particle's h
+  (variable smoothing) or h_factor dx.  Points far from all fluid give 0/0 -> 0.
+* :func:`profile` -- a field along points at one frame (default the last).
+* :func:`probe` -- a field at one point over the frames, linearly interpolated to the
+  requested times (``jnp.interp``: piecewise linear, differentiable in the values).
+* :func:`front` -- a smooth surge-front position: a soft maximum of the fluid's x
+  weighted towards the floor,
+
+  .. math:: X_f = \tau \log \sum_i w_i e^{x_i/\tau}, \qquad
+            w_i = \sigma\!\left(\frac{y_{floor} + b - y_i}{s}\right),
+
+  which tends to max{x_i : y_i < y_floor + b} as tau, s -> 0 (it exceeds that maximum
+  by at most tau log(count of particles near it)); measured from ``origin``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsph import eos as eos_mod
+from jaxsph.kernels import get as get_kernel
+
+__all__ = ["FIELDS", "OBSERVABLES", "interpolate", "profile", "probe", "front",
+           "kinetic_energy", "field_values"]
+
+
+def _component(k):
+    return lambda s, p, cfg: s.v[:, k]
+
+
+def _pressure(s, p, cfg):
+    return eos_mod.get(cfg.eos).pressure(s.rho, s.u, p)
+
+
+#: particle fields by name: (state, params, cfg) -> (N,)
+FIELDS: dict[str, Callable] = {
+    "rho": lambda s, p, cfg: s.rho,
+    "u": lambda s, p, cfg: s.u,
+    "p": _pressure,
+    "vx": _component(0), "vy": _component(1), "vz": _component(2),
+    "speed": lambda s, p, cfg: jnp.sqrt(jnp.sum(s.v ** 2, axis=1)),
+}
+
+
+def field_values(name: str, state, params, cfg):
+    try:
+        return FIELDS[name](state, params, cfg)
+    except KeyError:
+        raise KeyError(f"unknown field {name!r}; known: {', '.join(FIELDS)}") from None
+
+
+def _smoothing_length(state, params, cfg):
+    if state.h is not None:
+        return state.h
+    return jnp.full(state.rho.shape, params.h_factor * cfg.dx)
+
+
+def interpolate(state, params, cfg, points, values):
+    """Shepard-normalised SPH interpolation of per-particle ``values`` (N,) at
+    ``points`` (M, d) from the fluid particles: returns (M,)."""
+    kern = get_kernel(cfg.kernel)
+    pts = jnp.asarray(points, state.x.dtype).reshape(-1, cfg.dim)
+    d = pts[:, None, :] - state.x[None, :, :]
+    box = jnp.asarray(cfg.box, d.dtype)
+    per = jnp.asarray(cfg.periodic)
+    d = jnp.where(per, d - box * jnp.round(d / box), d)
+    r2 = jnp.sum(d ** 2, axis=-1)
+    r = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0)) * (r2 > 0)
+    h = _smoothing_length(state, params, cfg)[None, :]
+    vol = jnp.where(state.kind == 0, state.m / state.rho, 0.0)[None, :]
+    w = vol * kern.w(r, h, cfg.dim)
+    den = jnp.sum(w, axis=1)
+    num = jnp.sum(w * values[None, :], axis=1)
+    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), 0.0)
+
+
+def _frame(traj, i):
+    return jax.tree_util.tree_map(lambda a: a[i], traj.states)
+
+
+def profile(cfg, field, points, *, frame: int = -1):
+    """obs(traj, params) -> (M,): ``field`` interpolated at ``points`` at ``frame``."""
+    pts = np.asarray(points, np.float64).reshape(-1, cfg.dim)
+
+    def obs(traj, params):
+        s = _frame(traj, frame)
+        return interpolate(s, params, cfg, pts, field_values(field, s, params, cfg))
+
+    return obs
+
+
+def probe(cfg, field, point, times):
+    """obs(traj, params) -> (len(times),): ``field`` at ``point`` over time."""
+    pt = np.asarray(point, np.float64).reshape(1, cfg.dim)
+    t = jnp.asarray(np.asarray(times, np.float64))
+
+    def at(s, params):
+        return interpolate(s, params, cfg, pt, field_values(field, s, params, cfg))[0]
+
+    def obs(traj, params):
+        series = jax.vmap(at, in_axes=(0, None))(traj.states, params)
+        return jnp.interp(t, traj.times, series)
+
+    return obs
+
+
+def front_position(state, *, floor: float, band: float, softness: float, tau: float,
+                   origin: float = 0.0, axis: int = 0, up: int = -1):
+    """The soft-max surge front of one state (see the module docstring)."""
+    x = state.x[:, axis]
+    y = state.x[:, up]
+    w = jax.nn.sigmoid((floor + band - y) / softness) * (state.kind == 0)
+    return tau * jax.scipy.special.logsumexp(x / tau, b=w) - origin
+
+
+def front(cfg, times, *, floor: float | None = None, band: float | None = None,
+          softness: float | None = None, tau: float | None = None, origin=None,
+          include_initial: bool = True):
+    """obs(traj, params) -> (len(times),): the surge front at ``times`` (seconds).
+
+    Defaults in units of the particle spacing dx: band 2 dx above the floor (the
+    domain's lower y), softness dx/2, tau dx/4; the origin is the domain's lower x.
+    The front at t = 0 (``include_initial``) is taken from the trajectory's initial
+    state if the trajectory has one, otherwise extrapolation is flat."""
+    dx = cfg.dx
+    kw = dict(floor=cfg.lo[-1] if floor is None else floor,
+              band=2 * dx if band is None else band,
+              softness=0.5 * dx if softness is None else softness,
+              tau=0.25 * dx if tau is None else tau,
+              origin=cfg.lo[0] if origin is None else origin)
+    t = jnp.asarray(np.asarray(times, np.float64))
+
+    def obs(traj, params):
+        series = jax.vmap(lambda s: front_position(s, **kw))(traj.states)
+        return jnp.interp(t, traj.times, series)
+
+    return obs
+
+
+def kinetic_energy(traj, params=None):
+    """Fluid kinetic energy per frame, (F,)."""
+    s = traj.states
+    fluid = (s.kind == 0)
+    return 0.5 * jnp.sum(fluid * s.m * jnp.sum(s.v ** 2, axis=-1), axis=-1)
+
+
+#: observable factories by name, for calibration files
+OBSERVABLES = {"profile": profile, "probe": probe, "front": front}
