@@ -1,4 +1,5 @@
-"""Command line: ``jaxsph run`` and ``jaxsph info``.
+"""Command line: ``jaxsph run``, ``jaxsph info`` (and ``calibrate`` / ``sweep`` from
+:mod:`inverse.cli`).
 
     jaxsph run CASE.toml [--out FILE.h5] [--t-end T] [--set section.key=value ...]
                          [--overwrite] [--quiet]
@@ -37,6 +38,8 @@ def _parser():
     i.add_argument("scene")
     i.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     i.add_argument("--t-end", type=float)
+    from inverse import cli as inverse_cli  # calibrate, sweep (the inverse package)
+    inverse_cli.add_parsers(sub)
     return p
 
 
@@ -77,6 +80,9 @@ def _info(sc) -> str:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if args.cmd in ("calibrate", "sweep"):
+        from inverse import cli as inverse_cli
+        return inverse_cli.main(args)
     from .scene import SceneError, load
     t0 = time.perf_counter()
     try:

@@ -1,0 +1,173 @@
+r"""Gradient-based calibration: an optax loop over bounded parameters.
+
+Given ``loss_fn(theta) -> (loss, flags)`` with theta a dict of scalars, fit in the
+unconstrained variables z (theta = T(z), :mod:`inverse.transforms`):
+
+    z_{k+1} = z_k + optax_update(grad_z L(T(z_k))),
+
+with ``value_and_grad`` jit-compiled once (the parameters are traced, so nothing
+recompiles inside the loop).  Stop rule (first that holds):
+
+* ``loss <= target`` (``'target'``);
+* ``|L_k - L_{k-1}| <= rtol * |L_{k-1}|`` for ``patience`` iterations in a row
+  (``'stalled'``);
+* ``|grad_z L| <= gtol`` (``'gradient'``);
+* a guard flag or a non-finite loss (``'flags'``, the last good iterate is kept);
+* the iteration budget (``'budget'``).
+
+``history`` holds (iteration, loss, theta, |grad|) per iteration; :func:`report`
+formats the result.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from .transforms import Transform, identity
+
+__all__ = ["Fit", "calibrate", "report", "OPTIMIZERS", "optimizer"]
+
+#: optax optimisers by name: (learning_rate) -> GradientTransformation
+OPTIMIZERS = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw,
+              "rmsprop": optax.rmsprop, "adabelief": optax.adabelief,
+              # L-BFGS with optax's zoom line search (learning_rate scales the first step)
+              "lbfgs": lambda lr: optax.lbfgs(learning_rate=None if lr == 1.0 else lr)}
+
+
+def optimizer(name: str, learning_rate: float):
+    try:
+        return OPTIMIZERS[name](learning_rate)
+    except KeyError:
+        raise KeyError(f"unknown optimizer {name!r}; known: {', '.join(OPTIMIZERS)}") from None
+
+
+@dataclass
+class Fit:
+    theta: dict
+    loss: float
+    iterations: int
+    reason: str
+    initial_loss: float
+    history: list = field(default_factory=list)
+    compile_s: float = 0.0
+    run_s: float = 0.0
+
+    def as_dict(self) -> dict:
+        return dict(theta=self.theta, loss=self.loss, iterations=self.iterations,
+                    reason=self.reason, initial_loss=self.initial_loss,
+                    compile_s=self.compile_s, run_s=self.run_s, history=self.history)
+
+
+def _progress(log, every):
+    def show(k, loss, theta, gnorm):
+        if log and (k % every == 0):
+            vals = "  ".join(f"{n} {v:.6g}" for n, v in theta.items())
+            log(f"iter {k:>4d}  loss {loss:.6e}  |grad| {gnorm:.3e}  {vals}")
+    return show
+
+
+def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None,
+              opt=None, iterations: int = 200, target: float = 0.0, rtol: float = 0.0,
+              patience: int = 5, gtol: float = 0.0, log: Callable | None = None,
+              log_every: int = 10) -> Fit:
+    """Minimise ``loss_fn(theta)[0]`` from ``theta0`` (see the module docstring)."""
+    names = list(theta0)
+    tr = {n: (transforms or {}).get(n) or identity() for n in names}
+    dtype = jnp.result_type(float)
+    z = {n: tr[n].inverse(jnp.asarray(theta0[n], dtype)) for n in names}
+    opt = opt or optax.adam(0.05)
+    if log is None:
+        log = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    show = _progress(log, log_every)
+
+    def theta_of(z):
+        return {n: tr[n].forward(z[n]) for n in names}
+
+    def objective(z):
+        loss, flags = loss_fn(theta_of(z))
+        return loss, flags
+
+    t0 = time.perf_counter()
+    vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    vg = vg.lower(z).compile()
+    upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, lambda z: objective(z)[0]))
+    state = opt.init(z)
+    compile_s = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    history, reason, stall = [], "budget", 0
+    best = None
+    prev = None
+    init_loss = math.nan
+    for k in range(iterations + 1):
+        (loss, flags), g = vg(z)
+        loss = float(loss)
+        gnorm = float(optax.global_norm(g))
+        theta = {n: float(v) for n, v in theta_of(z).items()}
+        if k == 0:
+            init_loss = loss
+        if int(flags) or not math.isfinite(loss):
+            reason = "flags"
+            log(f"calibrate: guard flags {int(flags)} / loss {loss} at iteration {k}; "
+                f"keeping the last good iterate")
+            break
+        history.append(dict(iteration=k, loss=loss, grad_norm=gnorm, **theta))
+        best = (theta, loss, k)
+        show(k, loss, theta, gnorm)
+        if loss <= target:
+            reason = "target"
+            break
+        if gnorm <= gtol:
+            reason = "gradient"
+            break
+        if prev is not None and rtol > 0 and abs(loss - prev) <= rtol * abs(prev):
+            stall += 1
+            if stall >= patience:
+                reason = "stalled"
+                break
+        else:
+            stall = 0
+        prev = loss
+        if k == iterations:
+            break
+        z, state = upd(g, state, z, loss)
+    theta, loss, k = best if best else ({n: float(v) for n, v in theta0.items()},
+                                        math.nan, 0)
+    return Fit(theta=theta, loss=loss, iterations=k, reason=reason, initial_loss=init_loss,
+               history=history, compile_s=compile_s, run_s=time.perf_counter() - t1)
+
+
+def _apply(opt, g, state, z, value, value_fn):
+    """One optimiser step; line-search optimisers (L-BFGS) also get value/value_fn."""
+    try:
+        updates, state = opt.update(g, state, z, value=value, grad=g, value_fn=value_fn)
+    except TypeError:
+        updates, state = opt.update(g, state, z)
+    return optax.apply_updates(z, updates), state
+
+
+def report(fit: Fit, *, reference: dict | None = None, bounds: dict | None = None) -> str:
+    """A table of the fitted values (with the reference, e.g. a twin's truth)."""
+    lines = [f"{'parameter':<12} {'fitted':>12}" + (f" {'truth':>12} {'error':>9}"
+                                                   if reference else "")]
+    for n, v in fit.theta.items():
+        row = f"{n:<12} {v:>12.6g}"
+        if reference and n in reference:
+            r = reference[n]
+            row += f" {r:>12.6g} {abs(v - r) / abs(r) if r else abs(v):>8.2%}"
+        if bounds and n in bounds:
+            lo, hi = bounds[n]
+            near = [b for b in (lo, hi) if b is not None and abs(v - b) <= 1e-3 * max(1, abs(b))]
+            if near:
+                row += "  (at its bound)"
+        lines.append(row)
+    lines.append(f"loss {fit.loss:.6e} (initial {fit.initial_loss:.6e}) after "
+                 f"{fit.iterations} iterations; stop: {fit.reason}; compile "
+                 f"{fit.compile_s:.1f} s, loop {fit.run_s:.1f} s")
+    return "\n".join(lines)

@@ -1,0 +1,115 @@
+"""``jaxsph calibrate`` and ``jaxsph sweep`` (dispatched from :mod:`jaxsph.cli`).
+
+    jaxsph calibrate CALIB.toml [--iterations N] [--history FILE.json] [--quiet]
+    jaxsph sweep CASE.toml --param alpha=0.1:2.0:32 [--param beta=...] [--set ...]
+                 [--t-end T] [--out FILE.h5] [--observable NAME] [--overwrite] [--quiet]
+
+Bad input: one line ``jaxsph: error: ...`` and exit status 2, as ``jaxsph run``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+__all__ = ["add_parsers", "main"]
+
+
+def _err(msg: str) -> int:
+    print(f"jaxsph: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def add_parsers(sub):
+    c = sub.add_parser("calibrate", help="fit parameters to reference data (CALIB.toml)")
+    c.add_argument("calibration")
+    c.add_argument("--iterations", type=int, help="override optimizer.iterations")
+    c.add_argument("--history", help="history file (.json or .h5; default [output] history)")
+    c.add_argument("--quiet", action="store_true")
+    s = sub.add_parser("sweep", help="run a vmapped batch of parameter values")
+    s.add_argument("scene")
+    s.add_argument("--param", action="append", required=True, metavar="NAME=LO:HI:N",
+                   help="NAME=LO:HI:N (linspace) or NAME=V1,V2,...; several: the grid")
+    s.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    s.add_argument("--t-end", type=float)
+    s.add_argument("--out", help="output HDF5 (default SCENE_sweep.h5)")
+    s.add_argument("--observable", default="kinetic_energy",
+                   help="summary per member: kinetic_energy, max_speed, max_density, front")
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true")
+
+
+def main(args) -> int:
+    return {"calibrate": _calibrate, "sweep": _sweep}[args.cmd](args)
+
+
+def _log(quiet):
+    return (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+
+
+def _calibrate(args) -> int:
+    from . import calibrate, problem
+    log = _log(args.quiet)
+    ov = {"optimizer.iterations": args.iterations} if args.iterations is not None else None
+    try:
+        pb = problem.load(args.calibration, ov)
+    except (problem.CalibrationError, KeyError) as e:
+        return _err(str(e).strip("'\""))
+    log(f"jaxsph: calibrate {', '.join(pb.names)} on {pb.model.scene.name}: "
+        f"{pb.model.n_steps} steps, {pb.model.scene.n_particles} particles, "
+        f"{pb.optimizer} lr {pb.learning_rate}, up to {pb.iterations} iterations")
+    fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
+                              opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
+                              iterations=pb.iterations, log=log, **pb.stop)
+    print(calibrate.report(fit, reference=pb.truth, bounds=pb.bounds))
+    hist = args.history or pb.history or (
+        os.path.splitext(os.path.basename(args.calibration))[0] + "_history.json")
+    try:
+        _write_history(hist, fit, pb)
+    except OSError as e:
+        return _err(f"cannot write history {hist}: {e}")
+    log(f"jaxsph: history ({len(fit.history)} iterations) -> {hist}")
+    return 0 if fit.reason != "flags" else 1
+
+
+def _write_history(path, fit, pb):
+    d = fit.as_dict()
+    d.update(calibration=pb.path, truth=pb.truth, parameters=list(pb.names))
+    if path.endswith((".h5", ".hdf5")):
+        import h5py
+        import numpy as np
+        with h5py.File(path, "w") as f:
+            for k in fit.history[0] if fit.history else []:
+                f[f"history/{k}"] = np.array([h[k] for h in fit.history])
+            for k, v in fit.theta.items():
+                f.attrs[f"fitted_{k}"] = v
+            f.attrs["loss"], f.attrs["reason"] = fit.loss, fit.reason
+        return
+    with open(path, "w") as f:
+        json.dump(d, f, indent=1)
+
+
+def _sweep(args) -> int:
+    from jaxsph.scene import SceneError, load
+    from . import sweep
+    log = _log(args.quiet)
+    try:
+        values = sweep.grid([sweep.parse_param(p) for p in args.param])
+        sc = load(args.scene, args.set, t_end=args.t_end)
+    except (SceneError, sweep.SweepError) as e:
+        return _err(str(e))
+    out = args.out or os.path.splitext(os.path.basename(sc.path))[0] + "_sweep.h5"
+    if os.path.exists(out) and not args.overwrite:
+        return _err(f"{out} exists; pass --overwrite to replace it")
+    m = len(next(iter(values.values())))
+    log(f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} particles, "
+        f"{sc.n_frames} frames x {sc.steps_per_frame} steps -> {out}")
+    try:
+        r = sweep.run_sweep(sc, values, observable=args.observable, log=log)
+    except sweep.SweepError as e:
+        return _err(str(e))
+    sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)
+    print(sweep.summary_table(r))
+    log(f"jaxsph: {m} members on {r.devices} device(s): compile {r.compile_s:.2f} s, "
+        f"run {r.run_s:.2f} s -> {out}")
+    return 0

@@ -1,0 +1,335 @@
+"""Calibration files -> a :class:`Problem` (a loss over named parameters).
+
+A calibration file (TOML) names the case, the parameters to fit, the reference data
+and observable, the loss, the optimiser and where the history goes; the format is in
+the README ('Inverse problems').  Bad input raises :class:`CalibrationError` whose
+message is one line ``FILE: key: message``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxsph import expr
+from jaxsph.exact import sample as riemann_sample
+from jaxsph.scene import SceneError, load as load_scene
+from jaxsph.simulate import CHECKPOINTS
+from jaxsph.state import Params
+
+from . import losses, observables
+from .calibrate import OPTIMIZERS
+from .model import make_model
+from .transforms import for_bounds
+
+__all__ = ["CalibrationError", "Problem", "load", "loads", "PARAM_NAMES", "read_csv"]
+
+#: the scalar Params leaves that can be fitted or swept
+PARAM_NAMES = tuple(f.name for f in dataclasses.fields(Params)
+                    if f.name not in ("gravity", "dt"))
+SECTIONS = ("case", "parameters", "reference", "observable", "loss", "optimizer", "output")
+STATE_FIELDS = ("x", "v", "rho", "u")
+
+
+class CalibrationError(ValueError):
+    def __init__(self, message, *, file=None, key=None):
+        where = ": ".join(p for p in (file, key) if p)
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+def suggest(name, choices) -> str:
+    close = difflib.get_close_matches(str(name), list(choices), n=1, cutoff=0.5)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    return f"{hint}; known: {', '.join(choices)}"
+
+
+@dataclass
+class Problem:
+    """``loss_fn(theta) -> (loss, flags)`` with theta a dict name -> scalar."""
+
+    path: str
+    model: object
+    names: tuple
+    theta0: dict
+    bounds: dict
+    transforms: dict
+    loss_fn: Callable
+    predict: Callable  # theta -> observable values
+    reference: np.ndarray
+    truth: dict | None
+    optimizer: str
+    learning_rate: float
+    iterations: int
+    stop: dict
+    history: str | None
+    observable: str
+
+
+def read_csv(path, columns=None, file=None, key="reference.csv"):
+    """Numeric columns of a CSV file whose comment lines start with '#'; the first
+    non-comment line is the header."""
+    try:
+        lines = [ln for ln in Path(path).read_text().splitlines()
+                 if ln.strip() and not ln.lstrip().startswith("#")]
+    except FileNotFoundError:
+        raise CalibrationError(f"no such reference file {str(path)!r}", file=file,
+                               key=key) from None
+    header = [h.strip() for h in lines[0].split(",")]
+    try:
+        data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+    except ValueError as e:
+        raise CalibrationError(f"{path}: not a numeric CSV table ({e})", file=file,
+                               key=key) from None
+    columns = columns or header[:2]
+    out = []
+    for c in columns:
+        if c not in header:
+            raise CalibrationError(f"no column {c!r} in {path}{suggest(c, header)}",
+                                   file=file, key="reference.columns")
+        out.append(data[:, header.index(c)])
+    return out
+
+
+def load(path, overrides: dict | None = None) -> Problem:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise CalibrationError("no such calibration file", file=str(path)) from None
+    return loads(text, file=str(path), base=p.parent, overrides=overrides)
+
+
+def _get(tbl, key, kind, default=..., *, file, section, positive=False):
+    if key not in tbl:
+        if default is ...:
+            raise CalibrationError("missing", file=file, key=f"{section}.{key}")
+        return default
+    v = tbl[key]
+    if kind is float and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if not isinstance(v, kind):
+        raise CalibrationError(f"expected {getattr(kind, '__name__', kind)}, got {v!r}",
+                               file=file, key=f"{section}.{key}")
+    if positive and not v > 0:
+        raise CalibrationError(f"must be positive, got {v}", file=file, key=f"{section}.{key}")
+    return v
+
+
+def _grid(spec, dim, file, key):
+    """Points from {lo, hi, n} (1D) or a list of coordinates."""
+    if isinstance(spec, dict):
+        lo, hi, n = spec.get("lo"), spec.get("hi"), spec.get("n")
+        if lo is None or hi is None or not isinstance(n, int) or n < 1:
+            raise CalibrationError("give {lo, hi, n}", file=file, key=key)
+        g = np.linspace(float(lo), float(hi), n)
+        return g[:, None] if dim == 1 else g
+    return np.asarray(spec, np.float64).reshape(-1, dim) if dim > 1 else np.asarray(
+        spec, np.float64)[:, None]
+
+
+def loads(text, *, file="<calibration>", base=None, overrides=None) -> Problem:
+    base = Path(base or ".")
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"not valid TOML: {e}", file=file) from None
+    for k in raw:
+        if k not in SECTIONS:
+            raise CalibrationError(f"unknown section{suggest(k, SECTIONS)}", file=file, key=k)
+    for k, v in (overrides or {}).items():  # e.g. {"optimizer.iterations": 5}
+        sec, key = k.split(".", 1)
+        raw.setdefault(sec, {})[key] = v
+    g = lambda sec, key, kind, default=..., **kw: _get(  # noqa: E731
+        raw.get(sec, {}), key, kind, default, file=file, section=sec, **kw)
+
+    # ---- case
+    case = g("case", "file", str)
+    case_path = base / case
+    sets = g("case", "set", list, [])
+    try:
+        sc = load_scene(case_path, sets)
+    except SceneError as e:
+        raise CalibrationError(f"case: {e}", file=file, key="case.file") from None
+    t_end = g("case", "t_end", float, sc.t_end, positive=True)
+    n_frames = g("case", "n_frames", int, 1, positive=True)
+    checkpoint = g("case", "checkpoint", str, "block")
+    if checkpoint not in CHECKPOINTS:
+        raise CalibrationError(f"unknown scheme {checkpoint!r}{suggest(checkpoint, CHECKPOINTS)}",
+                               file=file, key="case.checkpoint")
+    model = make_model(sc, t_end=t_end, n_frames=n_frames, checkpoint=checkpoint)
+    st0, prm0, cfg = model.scene.state, model.scene.params, model.cfg
+
+    # ---- parameters
+    ptab = raw.get("parameters")
+    if not ptab:
+        raise CalibrationError("no parameters to fit", file=file, key="parameters")
+    theta0, bounds, tr, perturb = {}, {}, {}, {}
+    coords = {n: np.asarray(st0.x)[:, k] for k, n in enumerate("xyz"[:cfg.dim])}
+    fluid = np.asarray(st0.kind) == 0
+    for name, spec in ptab.items():
+        key = f"parameters.{name}"
+        if not isinstance(spec, dict):
+            spec = {"initial": spec}
+        if name not in PARAM_NAMES and "perturb" not in spec:
+            raise CalibrationError(f"unknown parameter{suggest(name, PARAM_NAMES)} (or give "
+                                   f"perturb = {{field, shape}} for an initial-state "
+                                   f"perturbation)", file=file, key=key)
+        init = spec.get("initial", float(getattr(prm0, name)) if name in PARAM_NAMES else 0.0)
+        lo, hi = spec.get("lower"), spec.get("upper")
+        for b, bn in ((lo, "lower"), (hi, "upper"), (init, "initial")):
+            if b is not None and not isinstance(b, (int, float)):
+                raise CalibrationError(f"{bn} must be a number, got {b!r}", file=file, key=key)
+        if lo is not None and hi is not None and not hi > lo:
+            raise CalibrationError(f"bounds: lower {lo} must be below upper {hi}",
+                                   file=file, key=key)
+        if (lo is not None and init <= lo) or (hi is not None and init >= hi):
+            raise CalibrationError(f"initial value {init} is not strictly inside the bounds "
+                                   f"[{lo}, {hi}]", file=file, key=key)
+        theta0[name], bounds[name], tr[name] = float(init), (lo, hi), for_bounds(lo, hi)
+        if "perturb" in spec:
+            perturb[name] = _perturbation(spec["perturb"], coords, fluid, cfg, st0, file, key)
+
+    def build(theta):
+        prm = dataclasses.replace(prm0, **{n: jnp.asarray(v, prm0.alpha.dtype)
+                                           for n, v in theta.items() if n in PARAM_NAMES})
+        st = st0
+        for n, (fld, shape) in perturb.items():
+            st = dataclasses.replace(st, **{fld: getattr(st, fld) + theta[n] * shape})
+        return st, prm
+
+    # ---- observable
+    otab = raw.get("observable", {})
+    kind = _get(otab, "type", str, "profile", file=file, section="observable")
+    if kind not in observables.OBSERVABLES:
+        raise CalibrationError(f"unknown observable {kind!r}{suggest(kind, observables.OBSERVABLES)}",
+                               file=file, key="observable.type")
+    fields = otab.get("field", "rho")
+    fields = [fields] if isinstance(fields, str) else list(fields)
+    for f in fields:
+        if f not in observables.FIELDS:
+            raise CalibrationError(f"unknown field {f!r}{suggest(f, observables.FIELDS)}",
+                                   file=file, key="observable.field")
+
+    # ---- reference
+    rtab = raw.get("reference", {})
+    sources = [k for k in ("csv", "twin", "riemann") if k in rtab]
+    if len(sources) != 1:
+        raise CalibrationError("give exactly one of csv, twin, riemann", file=file,
+                               key="reference")
+    src = sources[0]
+    coords_ref = values_ref = None
+    if src == "csv":
+        cols = rtab.get("columns")
+        scale = rtab.get("scale", [1.0, 1.0])
+        a, b = read_csv(base / rtab["csv"], cols, file=file)
+        coords_ref, values_ref = a * float(scale[0]), b * float(scale[1])
+    where = otab.get("points", otab.get("times"))
+    if coords_ref is None:
+        if where is None:
+            raise CalibrationError("give points (profile) or times (probe, front) for a "
+                                   f"{src} reference", file=file, key="observable.points")
+        coords_ref = _grid(where, cfg.dim if kind == "profile" else 1, file,
+                           "observable.points")
+        if kind != "profile":
+            coords_ref = coords_ref[:, 0]
+    obs = _observable(kind, fields, cfg, coords_ref, otab, model, file)
+
+    def predict(theta):
+        st, prm = build(theta)
+        traj, flags = model.run(st, prm)
+        return obs(traj, prm), flags
+
+    truth = None
+    if src == "twin":
+        truth = {k: float(v) for k, v in rtab["twin"].items()}
+        for k in truth:
+            if k not in theta0 and k not in PARAM_NAMES:
+                raise CalibrationError(f"unknown parameter{suggest(k, PARAM_NAMES)}",
+                                       file=file, key=f"reference.twin.{k}")
+        ref, flags = jax.jit(predict)({**theta0, **truth})
+        if int(flags):
+            raise CalibrationError(f"the twin run tripped guard flags {int(flags)}",
+                                   file=file, key="reference.twin")
+        values_ref = np.asarray(ref)
+    elif src == "riemann":
+        rs = rtab["riemann"]
+        sol = riemann_sample(tuple(rs["left"]), tuple(rs["right"]), coords_ref[:, 0],
+                             model.scene.t_end, gamma=float(rs.get("gamma", 1.4)),
+                             x0=float(rs.get("x0", 0.0)))
+        names = {"rho": "rho", "vx": "u", "p": "p", "u": "e"}
+        try:
+            values_ref = np.concatenate([sol[names[f]] for f in fields])
+        except KeyError:
+            raise CalibrationError("a Riemann reference has fields rho, vx, p, u",
+                                   file=file, key="observable.field") from None
+    ref = jnp.asarray(values_ref, prm0.alpha.dtype)
+
+    # ---- loss, optimiser, output
+    ltab = raw.get("loss", {})
+    lname = _get(ltab, "type", str, "l2", file=file, section="loss")
+    if lname not in losses.LOSSES:
+        raise CalibrationError(f"unknown loss {lname!r}{suggest(lname, losses.LOSSES)}",
+                               file=file, key="loss.type")
+    lkw = {k: float(v) for k, v in ltab.items() if k != "type"}
+    misfit = losses.get(lname, **lkw)
+
+    def loss_fn(theta):
+        pred, flags = predict(theta)
+        return misfit(pred, ref), flags
+
+    opt = g("optimizer", "name", str, "adam")
+    if opt not in OPTIMIZERS:
+        raise CalibrationError(f"unknown optimizer {opt!r}{suggest(opt, OPTIMIZERS)}",
+                               file=file, key="optimizer.name")
+    stop = dict(rtol=g("optimizer", "rtol", float, 0.0), patience=g("optimizer", "patience", int, 5),
+                target=g("optimizer", "target", float, 0.0), gtol=g("optimizer", "gtol", float, 0.0))
+    return Problem(path=file, model=model, names=tuple(theta0), theta0=theta0, bounds=bounds,
+                   transforms=tr, loss_fn=loss_fn, predict=predict, reference=np.asarray(ref),
+                   truth=truth, optimizer=opt,
+                   learning_rate=g("optimizer", "learning_rate", float, 0.05, positive=True),
+                   iterations=g("optimizer", "iterations", int, 100),
+                   stop=stop, history=raw.get("output", {}).get("history"), observable=kind)
+
+
+def _perturbation(spec, coords, fluid, cfg, st0, file, key):
+    fld = spec.get("field")
+    if fld not in STATE_FIELDS or getattr(st0, fld) is None:
+        raise CalibrationError(f"perturb.field must be one of {STATE_FIELDS} present in the "
+                               f"case, got {fld!r}", file=file, key=key)
+    shape = spec.get("shape")
+    comps = shape if isinstance(shape, list) else [shape]
+    try:
+        arr = np.stack([expr.evaluate(str(c), coords) for c in comps], -1)
+    except expr.ExpressionError as e:
+        raise CalibrationError(f"perturb.shape: {e}", file=file, key=key) from None
+    target = getattr(st0, fld)
+    if target.ndim == 1:
+        arr = arr[:, 0]
+    elif arr.shape[1] != cfg.dim:
+        raise CalibrationError(f"perturb.shape needs {cfg.dim} components for {fld!r}",
+                               file=file, key=key)
+    arr = arr * (fluid[:, None] if arr.ndim == 2 else fluid)
+    return fld, jnp.asarray(arr, target.dtype)
+
+
+def _observable(kind, fields, cfg, where, otab, model, file):
+    if kind == "profile":
+        obs = [observables.profile(cfg, f, where) for f in fields]
+        return lambda traj, prm: jnp.concatenate([o(traj, prm) for o in obs])
+    if kind == "probe":
+        point = otab.get("point")
+        if point is None:
+            raise CalibrationError("a probe needs point = [...]", file=file,
+                                   key="observable.point")
+        obs = [observables.probe(cfg, f, point, where) for f in fields]
+        return lambda traj, prm: jnp.concatenate([o(traj, prm) for o in obs])
+    kw = {k: float(otab[k]) for k in ("floor", "band", "softness", "tau", "origin") if k in otab}
+    return observables.front(cfg, where, **kw)
+

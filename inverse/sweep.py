@@ -1,0 +1,219 @@
+"""Batched parameter sweeps: every member in one vmapped, jit-compiled run.
+
+Members differ only in :class:`jaxsph.state.Params` values (traced), so one compiled
+chunk serves all of them; they share one neighbour-list capacity (allocated from the
+common initial state with room ``capacity_factor``) and each carries its own list.
+Per-member flags (bits of :data:`jaxsph.simulate.FLAGS`: overflow, non-finite, skin)
+plus ``wall_crossing`` (a fluid particle outside the domain on a non-periodic axis)
+are reported, not retried: a flagged member's frames after the flag are untrustworthy.
+
+With several devices the member axis is split over a 1D mesh ('member') with
+``NamedSharding`` (members padded to a multiple of the device count); XLA partitions
+the vmapped computation, no code change per device.  Across hosts, call
+``jax.distributed.initialize()`` first: ``jax.devices()`` then lists every host's
+devices and the same mesh spans them.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from jaxsph import neighbours, simulate
+from jaxsph.simulate import OVERFLOW, NONFINITE
+
+from . import observables
+from .problem import PARAM_NAMES, suggest
+
+__all__ = ["parse_param", "grid", "SUMMARIES", "SweepResult", "run_sweep", "write_hdf5",
+           "summary_table"]
+
+
+class SweepError(ValueError):
+    pass
+
+
+def parse_param(text: str):
+    """'alpha=0.1:2.0:32' (linspace) or 'alpha=0.1,0.5,1.0' -> (name, values)."""
+    name, sep, spec = text.partition("=")
+    name = name.strip()
+    if not sep:
+        raise SweepError(f"--param {text!r}: write NAME=LO:HI:N or NAME=V1,V2,...")
+    if name not in PARAM_NAMES:
+        raise SweepError(f"--param: unknown parameter {name!r}{suggest(name, PARAM_NAMES)}")
+    try:
+        if ":" in spec:
+            lo, hi, n = spec.split(":")
+            if int(n) < 1:
+                raise ValueError("N must be >= 1")
+            vals = np.linspace(float(lo), float(hi), int(n))
+        else:
+            vals = np.array([float(v) for v in spec.split(",")])
+    except ValueError as e:
+        raise SweepError(f"--param {text!r}: {e}") from None
+    return name, vals
+
+
+def grid(specs) -> dict:
+    """The Cartesian product of several (name, values): name -> (M,) arrays."""
+    names = [n for n, _ in specs]
+    if len(set(names)) != len(names):
+        raise SweepError(f"--param: a parameter is given twice ({names})")
+    rows = list(itertools.product(*[v for _, v in specs]))
+    return {n: np.array([r[k] for r in rows]) for k, n in enumerate(names)}
+
+
+def _front(s, cfg):
+    return observables.front_position(s, floor=cfg.lo[-1], band=2 * cfg.dx,
+                                      softness=0.5 * cfg.dx, tau=0.25 * cfg.dx,
+                                      origin=cfg.lo[0])
+
+
+#: per-member scalar summaries of the final state: (state, params, cfg) -> scalar
+SUMMARIES = {
+    "kinetic_energy": lambda s, p, cfg: 0.5 * jnp.sum((s.kind == 0) * s.m * jnp.sum(s.v ** 2, -1)),
+    "max_speed": lambda s, p, cfg: jnp.max((s.kind == 0) * jnp.sqrt(jnp.sum(s.v ** 2, -1))),
+    "max_density": lambda s, p, cfg: jnp.max(jnp.where(s.kind == 0, s.rho, -jnp.inf)),
+    "front": lambda s, p, cfg: _front(s, cfg),
+}
+
+
+def _wall_crossing(s, cfg):
+    lo, hi = jnp.asarray(cfg.lo), jnp.asarray(cfg.hi)
+    free = ~jnp.asarray(cfg.periodic)
+    out = ((s.x < lo) | (s.x > hi)) & free
+    return jnp.any(out.any(-1) & (s.kind == 0))
+
+
+@dataclass
+class SweepResult:
+    values: dict          # name -> (M,)
+    times: np.ndarray     # (F + 1,)
+    frames: dict          # position/velocity/density -> (M, F + 1, N, ...)
+    flags: np.ndarray     # (M,) uint8, simulate.FLAGS bits
+    wall_crossing: np.ndarray  # (M,) bool
+    summary: np.ndarray   # (M,)
+    observable: str
+    capacity: int
+    devices: int
+    run_s: float
+    compile_s: float
+
+
+def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
+              capacity_factor: float = 1.5, devices=None, keep_frames: bool = True,
+              log=None) -> SweepResult:
+    """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays)."""
+    import time
+    if observable not in SUMMARIES:
+        raise SweepError(f"--observable: unknown {observable!r}{suggest(observable, SUMMARIES)}")
+    cfg, st0, prm0 = sc.cfg, sc.state, sc.params
+    m = len(next(iter(values.values())))
+    devices = list(devices if devices is not None else jax.devices())
+    nd = len(devices)
+    mp = -(-m // nd) * nd  # padded to a multiple of the device count
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], mp - m, 0)])  # noqa: E731
+    dtype = prm0.alpha.dtype
+    prm_b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (mp,) + a.shape), prm0)
+    prm_b = type(prm0)(**{**prm_b.__dict__,
+                          **{n: jnp.asarray(pad(np.asarray(v)), dtype) for n, v in values.items()}})
+    search = neighbours.make(cfg, warn=False)
+    n = st0.n
+    nb = search.allocate(st0.x)
+    cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
+                                      cfg.neighbour_format == "dense", capacity_factor)
+    nbrs = neighbours.with_capacity(nb, cap, n)
+    init, _, _ = simulate.make_step(cfg)
+    chunk = simulate.make_chunk(cfg, search, sc.steps_per_frame // cfg.rebuild_every)
+    summ = SUMMARIES[observable]
+
+    def first(p):
+        nb1 = search.update(st0.x, nbrs)
+        return init(st0, p, nb1.idx), nb1
+
+    def frame(carry, nb, p, step0):
+        carry, nb, f, _ = chunk(carry, nb, p, step0)
+        wall = _wall_crossing(carry.state, cfg)
+        return carry, nb, f, wall, summ(carry.state, p, cfg)
+
+    put = lambda tree: tree  # noqa: E731
+    if nd > 1:
+        mesh = Mesh(np.array(devices), ("member",))
+        sh = NamedSharding(mesh, P("member"))
+        put = lambda tree: jax.device_put(tree, sh)  # noqa: E731
+    t0 = time.perf_counter()
+    with neighbours.quiet():
+        prm_b = put(prm_b)
+        carry, nbb = jax.jit(jax.vmap(first))(prm_b)
+        vframe = jax.jit(jax.vmap(frame, in_axes=(0, 0, 0, None))).lower(
+            carry, nbb, prm_b, 0).compile()
+    compile_s = time.perf_counter() - t0
+    take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
+                      "density": np.asarray(s.rho)}
+    frames = [take(carry.state)] if keep_frames else []
+    flags = np.zeros(mp, np.uint8)
+    wall = np.zeros(mp, bool)
+    summary = None
+    t1 = time.perf_counter()
+    with neighbours.quiet():
+        for k in range(sc.n_frames):
+            carry, nbb, f, w, s = vframe(carry, nbb, prm_b, k * sc.steps_per_frame)
+            flags |= np.asarray(f)
+            wall |= np.asarray(w)
+            summary = np.asarray(s)
+            if keep_frames:
+                frames.append(take(carry.state))
+            if log:
+                log(f"sweep: frame {k + 1}/{sc.n_frames}, {int(np.sum(flags[:m] != 0))} "
+                    f"member(s) flagged")
+    run_s = time.perf_counter() - t1
+    stacked = {k: np.stack([fr[k] for fr in frames], 1)[:m] for k in frames[0]} if frames else {}
+    times = np.arange(sc.n_frames + 1) * sc.t_frame
+    return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
+                       frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
+                       summary=summary[:m], observable=observable, capacity=cap, devices=nd,
+                       run_s=run_s, compile_s=compile_s)
+
+
+def member_flags(r: SweepResult, i: int) -> str:
+    parts = [simulate.describe_flags(int(r.flags[i]))] if r.flags[i] else []
+    if r.wall_crossing[i]:
+        parts.append("wall crossing")
+    return ", ".join(parts) or "ok"
+
+
+def summary_table(r: SweepResult) -> str:
+    names = list(r.values)
+    head = "  ".join(f"{n:>10}" for n in ["member"] + names + [r.observable]) + "  flags"
+    rows = [head]
+    for i in range(len(r.summary)):
+        vals = [f"{i:>10d}"] + [f"{r.values[n][i]:>10.4g}" for n in names] + [
+            f"{r.summary[i]:>10.5g}"]
+        rows.append("  ".join(vals) + "  " + member_flags(r, i))
+    return "\n".join(rows)
+
+
+def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool = False):
+    """Datasets with a leading member axis: params/<name> (M,), position (M, F+1, N, d),
+    velocity, density (M, F+1, N), flags (M,), overflow/nonfinite/wall_crossing (M,),
+    summary/<observable> (M,); time (F+1,)."""
+    import h5py
+    with h5py.File(path, "w" if overwrite else "w-") as f:
+        f.attrs["config"] = config_toml
+        f.attrs["members"] = len(r.summary)
+        f.attrs["capacity"] = r.capacity
+        f.attrs["devices"] = r.devices
+        f["time"] = r.times
+        for k, v in r.values.items():
+            f[f"params/{k}"] = v
+        for k, v in r.frames.items():
+            f.create_dataset(k, data=v, compression="gzip")
+        f["flags"] = r.flags
+        f["overflow"] = (r.flags & OVERFLOW) != 0
+        f["nonfinite"] = (r.flags & NONFINITE) != 0
+        f["wall_crossing"] = r.wall_crossing
+        f[f"summary/{r.observable}"] = r.summary
