@@ -72,6 +72,8 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
     nb = search.allocate(sc.state.x)
     cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
                                       cfg.neighbour_format == "dense", capacity_factor)
+    if cfg.neighbour_format == "dense":  # jax-md's rebuilt rows are at most N wide
+        cap = min(cap, n)
     nbrs = neighbours.with_capacity(nb, cap, n)
     init, _, _ = simulate.make_step(cfg)
     chunk = simulate.make_chunk(cfg, search, spf // k, checkpoint=checkpoint)

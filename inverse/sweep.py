@@ -101,7 +101,7 @@ class SweepResult:
     capacity: int
     devices: int
     run_s: float
-    compile_s: float
+    compile_s: float  # with several devices the first frame's compile is in run_s
 
 
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
@@ -126,6 +126,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     nb = search.allocate(st0.x)
     cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
                                       cfg.neighbour_format == "dense", capacity_factor)
+    if cfg.neighbour_format == "dense":  # jax-md's rebuilt rows are at most N wide
+        cap = min(cap, n)
     nbrs = neighbours.with_capacity(nb, cap, n)
     init, _, _ = simulate.make_step(cfg)
     chunk = simulate.make_chunk(cfg, search, sc.steps_per_frame // cfg.rebuild_every)
@@ -149,8 +151,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     with neighbours.quiet():
         prm_b = put(prm_b)
         carry, nbb = jax.jit(jax.vmap(first))(prm_b)
-        vframe = jax.jit(jax.vmap(frame, in_axes=(0, 0, 0, None))).lower(
-            carry, nbb, prm_b, 0).compile()
+        vframe = jax.jit(jax.vmap(frame, in_axes=(0, 0, 0, None)))
+        if nd == 1:  # ahead of time, so compile and run times are separate
+            vframe = vframe.lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0
     take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
                       "density": np.asarray(s.rho)}

@@ -48,7 +48,9 @@ CASES = {
 REL, EPS = 1e-5, 1e-6
 
 
-@pytest.fixture(scope="module", params=list(CASES))
+@pytest.fixture(scope="module", params=[
+    "sod", pytest.param("taylor_green", marks=pytest.mark.slow),
+    pytest.param("dam_break", marks=pytest.mark.slow)])  # ~40 s each on 2 busy cores
 def problem(request):
     path, ov, t_end, names, fields, noise = CASES[request.param]
     model = make_model(load(path, ov), t_end=t_end, n_frames=1, checkpoint="nested")

@@ -1,0 +1,124 @@
+"""Calibration: the twin experiment, the loop's stop rules and compile-once, transforms,
+losses, and calibration-file errors (one line, exit 2)."""
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from inverse import calibrate, losses, problem, transforms
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TWIN = os.path.join(ROOT, "cases", "calibrate_sod_twin.toml")
+TINY_SOD = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "block.3.dx=0.05"]
+
+
+def _fit(pb):
+    return calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
+                               opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
+                               iterations=pb.iterations, log=lambda m: None, **pb.stop)
+
+
+def test_twin_recovers_alpha_beta_small_tube():
+    """cases/calibrate_sod_twin.toml on a 1/10-resolution tube (90 fluid particles) to t = 0.03 (the case's
+    size is the slow test below): truth alpha 0.6, beta 1.4 within 2%, <= 200 iterations."""
+    pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.03})
+    fit = _fit(pb)
+    assert fit.iterations <= 200
+    for k, v in pb.truth.items():
+        assert abs(fit.theta[k] / v - 1) < 0.02, (k, fit.theta[k], fit.iterations)
+
+
+@pytest.mark.slow
+def test_twin_recovers_alpha_beta_case_size():
+    pb = problem.load(TWIN)
+    fit = _fit(pb)
+    assert fit.iterations <= 200
+    for k, v in pb.truth.items():
+        assert abs(fit.theta[k] / v - 1) < 0.02, (k, fit.theta[k], fit.iterations)
+
+
+def test_loop_compiles_once_and_stops():
+    target = {"a": 2.5, "b": 0.3}
+
+    def loss_fn(th):
+        return (th["a"] - target["a"]) ** 2 + 10 * (th["b"] - target["b"]) ** 2, jnp.uint8(0)
+
+    tr = {"a": transforms.for_bounds(0.0, 10.0), "b": transforms.for_bounds(0.0)}
+    msgs = []
+
+    class H:
+        level = 0
+
+        def handle(self, rec):
+            msgs.append(rec.getMessage())
+
+    import logging
+    h = logging.Handler()
+    h.emit = lambda rec: msgs.append(rec.getMessage())
+    log = logging.getLogger("jax")
+    log.addHandler(h)
+    try:
+        with jax.log_compiles(True):
+            fit = calibrate.calibrate(loss_fn, {"a": 1.0, "b": 1.0}, transforms=tr,
+                                      opt=calibrate.optimizer("adam", 0.1), iterations=400,
+                                      target=1e-10, log=lambda m: None)
+    finally:
+        log.removeHandler(h)
+    assert fit.reason == "target" and fit.iterations < 400
+    assert fit.theta["a"] == pytest.approx(2.5, abs=1e-4)
+    assert fit.theta["b"] == pytest.approx(0.3, abs=1e-4)
+    n_objective = sum("objective" in m and "Compiling" in m for m in msgs)
+    n_update = sum("<lambda>" in m and "Compiling" in m for m in msgs)
+    assert n_objective <= 1 and n_update <= 1, msgs
+    assert len(fit.history) == fit.iterations + 1
+
+
+def test_transforms_round_trip_and_respect_bounds():
+    for t, vals in [(transforms.bounded(0.1, 3.0), [0.2, 1.0, 2.9]),
+                    (transforms.positive(0.5), [0.6, 5.0]), (transforms.identity(), [-1.0, 2.0]),
+                    (transforms.for_bounds(None, 2.0), [-3.0, 1.9])]:
+        for v in vals:
+            assert float(t.forward(t.inverse(jnp.asarray(v)))) == pytest.approx(v, rel=1e-10)
+    b = transforms.bounded(0.1, 3.0)
+    z = jnp.linspace(-50, 50, 11)
+    th = b.forward(z)
+    assert bool(jnp.all((th >= 0.1) & (th <= 3.0)))
+    with pytest.raises(ValueError):
+        transforms.bounded(1.0, 1.0)
+
+
+def test_losses():
+    p, r = jnp.array([1.0, 2.0, 5.0]), jnp.array([1.0, 1.0, 1.0])
+    assert float(losses.get("l2")(p, r)) == pytest.approx((0 + 1 + 16) / 3)
+    assert float(losses.get("l1")(p, r)) == pytest.approx((0 + 1 + 4) / 3)
+    assert float(losses.get("huber", delta=1.0)(p, r)) == pytest.approx((0 + 0.5 + 3.5) / 3)
+    with pytest.raises(KeyError, match="l2"):
+        losses.get("l3")
+
+
+BAD = [
+    ('[parameters]\nalpah = { initial = 1.0 }', "unknown parameter (did you mean 'alpha'?)"),
+    ('[parameters]\nalpha = { initial = 1.0, lower = 2.0, upper = 0.5 }',
+     "bounds: lower 2.0 must be below upper 0.5"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ncsv = "nope.csv"',
+     "no such reference file"),
+]
+
+
+@pytest.mark.parametrize("body,message", BAD, ids=["name", "bounds", "csv"])
+def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
+    f = tmp_path / "c.toml"
+    f.write_text(f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
+                 f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n{body}\n')
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "calibrate", str(f)],
+                       capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxsph: error: "), r.stderr
+    assert message in lines[0] and "Traceback" not in r.stderr

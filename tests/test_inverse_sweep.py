@@ -1,0 +1,104 @@
+"""Vmapped sweeps against sequential runs, per-member flags, HDF5 layout, sharding."""
+import os
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+from inverse import sweep
+from jaxsph.cli import main
+from jaxsph.scene import load
+from jaxsph.simulate import Simulation
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
+SMALL = ["block.0.dx=0.1", 'scene.dtype="float64"', "time.output_every=0.01"]
+
+
+def _sequential_ke(mu):
+    sc = load(TG, SMALL + [f"effects.physical_viscosity.mu={mu}"], t_end=0.02)
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    s = sim.run()
+    return 0.5 * float(np.sum(np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1)))
+
+
+def test_vmapped_members_match_sequential_runs():
+    sc = load(TG, SMALL, t_end=0.02)
+    mus = np.array([0.005, 0.02, 0.05])
+    r = sweep.run_sweep(sc, {"mu": mus})
+    assert r.flags.tolist() == [0, 0, 0] and not r.wall_crossing.any()
+    assert r.frames["position"].shape == (3, sc.n_frames + 1, sc.n_particles, 2)
+    for i, mu in [(0, mus[0]), (2, mus[2])]:
+        assert r.summary[i] == pytest.approx(_sequential_ke(mu), rel=1e-10)
+    assert r.summary[0] > r.summary[1] > r.summary[2]  # more viscosity, less energy
+
+
+def test_grid_parse_and_errors():
+    vals = sweep.grid([sweep.parse_param("alpha=0.1:2.0:3"), sweep.parse_param("beta=1,2")])
+    assert len(vals["alpha"]) == 6 and sorted(set(vals["beta"])) == [1.0, 2.0]
+    np.testing.assert_allclose(sorted(set(vals["alpha"])), [0.1, 1.05, 2.0])
+    with pytest.raises(sweep.SweepError, match="did you mean 'alpha'"):
+        sweep.parse_param("alpah=0:1:2")
+    with pytest.raises(sweep.SweepError, match="NAME=LO:HI:N"):
+        sweep.parse_param("alpha")
+
+
+def test_wall_crossing_flag():
+    import dataclasses
+    import jax.numpy as jnp
+    sc = load(os.path.join(ROOT, "cases", "dam_break_2d.toml"), ["block.0.dx=0.005715", "block.1.dx=0.005715"])
+    s = sc.state
+    assert not bool(sweep._wall_crossing(s, sc.cfg))
+    i = int(np.flatnonzero(np.asarray(s.kind) == 0)[0])
+    s2 = dataclasses.replace(s, x=s.x.at[i, 0].set(-0.01))
+    assert bool(sweep._wall_crossing(s2, sc.cfg))
+
+
+def test_cli_sweep_writes_member_axis(tmp_path, capsys):
+    out = tmp_path / "s.h5"
+    rc = main(["sweep", TG, "--param", "mu=0.01:0.03:2", "--param", "c0=8,10", "--t-end", "0.02",
+               "--out", str(out), "--quiet"] + sum([["--set", s] for s in SMALL], []))
+    assert rc == 0
+    table = capsys.readouterr().out
+    assert "kinetic_energy" in table and len(table.strip().splitlines()) == 5
+    with h5py.File(out) as f:
+        assert f["params/mu"].shape == (4,) and f["summary/kinetic_energy"].shape == (4,)
+        assert f["position"].shape[0] == 4 and f["position"].shape[1] == f["time"].shape[0]
+        assert f["flags"][:].tolist() == [0, 0, 0, 0]
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", TG, "--param", "alpah=0:1:2"],
+                       capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [
+        "jaxsph: error: --param: unknown parameter 'alpah' (did you mean 'alpha'?); known: "
+        "h_factor, alpha, beta, phi_factor, c0, rho0, gamma, mu, gas_rt_m"]
+
+
+SHARDED = r"""
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from inverse import sweep
+from jaxsph.scene import load
+sc = load({tg!r}, {small!r}, t_end=0.02)
+assert len(jax.devices()) == 4, jax.devices()
+vals = {{"mu": np.linspace(0.005, 0.05, 6)}}   # 6 members, padded to 8 over 4 devices
+r4 = sweep.run_sweep(sc, vals)
+r1 = sweep.run_sweep(sc, vals, devices=jax.devices()[:1])
+assert r4.devices == 4 and r1.devices == 1
+np.testing.assert_allclose(r4.summary, r1.summary, rtol=1e-12)
+assert r4.summary.shape == (6,)
+print("SHARDED-OK")
+"""
+
+
+def test_member_axis_sharded_over_four_cpu_devices():
+    code = SHARDED.format(tg=TG, small=SMALL)
+    env = {**os.environ, "PYTHONPATH": ROOT,
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "SHARDED-OK" in r.stdout
