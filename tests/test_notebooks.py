@@ -40,6 +40,22 @@ def _execute(path: Path, size: str, out_dir: Path, timeout: int) -> None:
                 os.environ[k] = v
 
 
+def test_readme_lists_the_notebooks_in_order():
+    """notebooks/README.md names every notebook, in order; the ones not written are 'planned'."""
+    import re
+
+    rows = [line for line in (ROOT / "notebooks" / "README.md").read_text().splitlines()
+            if re.match(r"\| \[?`\d\d_", line)]
+    listed = [re.search(r"`(\d\d_\w+\.ipynb)`", r).group(1) for r in rows]
+    assert listed == sorted(listed)
+    present = {p.name for p in NOTEBOOKS}
+    assert present <= set(listed)
+    for row, name in zip(rows, listed):
+        assert (name in present) != ("*planned*" in row), row
+    assert {"01_kernels.ipynb", "02_particle_approximation.ipynb", "03_first_simulation.ipynb",
+            "04_artificial_viscosity.ipynb"} <= present
+
+
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs_small(path, tmp_path):
     _execute(path, "small", tmp_path, timeout=300)
