@@ -300,7 +300,7 @@ def tank_scene(wall, t_end, gap=1.0):
         # move the frame so its first row is gap*dx from the fluid's first row
         off = (gap - 1.0) * dx
         block = block.replace("lo = [0.0, 0.0]", f"lo = [{-off}, {-off}]").replace(
-            "hi = [0.1, 0.13]", f"hi = [{0.1 + off}, 0.13]")
+            "hi = [0.1, 0.13]", f"hi = [{0.1 + off}, {0.13 - off}]")
         new = text[:i] + block + text[j:]
     else:
         g = -(gap - 0.5) * dx
@@ -365,7 +365,7 @@ def boundaries(quick, out):
         rows.append(row(f"boundary:{wall}", sc.n_particles, "bottom p error", e, None, None,
                         wall_s, f"max|v|/sqrt(gH) {vn:.2e}"))
         bars.append((wall, e, vn))
-    gaps = (0.5, 1.0, 2.0) if quick else (0.5, 0.75, 1.0, 1.5, 2.0)
+    gaps = (0.5, 1.0, 2.0) if quick else (0.5, 1.0, 1.5, 2.0)  # whole lattices of dx/2
     for wall in ("dummy_adami", "repulsive"):
         for gap in gaps:
             sc = tank_scene(wall, t_end, gap)
