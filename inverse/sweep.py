@@ -130,7 +130,10 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         cap = min(cap, n)
     nbrs = neighbours.with_capacity(nb, cap, n)
     init, _, _ = simulate.make_step(cfg)
-    chunk = simulate.make_chunk(cfg, search, sc.steps_per_frame // cfg.rebuild_every)
+    # members=True: one neighbour rebuild decision for all members per block (under a
+    # plain vmap jax-md's cond turns into a select that rebuilds every block)
+    chunk = simulate.make_chunk(cfg, search, sc.steps_per_frame // cfg.rebuild_every,
+                                members=True)
     summ = SUMMARIES[observable]
 
     def first(p):
@@ -139,8 +142,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
 
     def frame(carry, nb, p, step0):
         carry, nb, f, _ = chunk(carry, nb, p, step0)
-        wall = _wall_crossing(carry.state, cfg)
-        return carry, nb, f, wall, summ(carry.state, p, cfg)
+        wall = jax.vmap(lambda s: _wall_crossing(s, cfg))(carry.state)
+        return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, cfg))(carry.state, p)
 
     put = lambda tree: tree  # noqa: E731
     if nd > 1:
@@ -151,7 +154,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     with neighbours.quiet():
         prm_b = put(prm_b)
         carry, nbb = jax.jit(jax.vmap(first))(prm_b)
-        vframe = jax.jit(jax.vmap(frame, in_axes=(0, 0, 0, None)))
+        vframe = jax.jit(frame)
         if nd == 1:  # ahead of time, so compile and run times are separate
             vframe = vframe.lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0

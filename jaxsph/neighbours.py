@@ -65,6 +65,7 @@ class NeighbourSearch:
     fns: object
     origin: np.ndarray
     cfg: object
+    rebuild_fns: object = None  # the same list with dr_threshold = 0 (always rebuilds)
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
@@ -78,6 +79,18 @@ class NeighbourSearch:
 
     def update(self, x, nbrs):
         return self.fns.update(self.shift(x), nbrs)
+
+    def needs_update(self, x, nbrs):
+        """Has a particle moved more than skin/4 since the last build (jax-md's rule)?"""
+        d = displacement_fn(self.cfg)(self.shift(x), nbrs.reference_position)
+        return jnp.any(jnp.sum(d * d, axis=-1) > (0.25 * self.cfg.skin) ** 2)
+
+    def rebuild(self, x, nbrs):
+        """A fresh build into ``nbrs``'s capacity.  For batched runs: decide with
+        :meth:`needs_update` over all members, then rebuild them all under one
+        ``lax.cond`` (inside ``vmap`` jax-md's own cond becomes a select that builds
+        the list in every block)."""
+        return self.rebuild_fns.update(self.shift(x), nbrs)
 
 
 @contextlib.contextmanager
@@ -110,11 +123,11 @@ def make(cfg, *, warn: bool = True, capacity_multiplier: float = 1.25) -> Neighb
                f"some axis")
         warnings.warn(f"{why}, so the neighbour list is built from all pairs "
                       f"(time and memory ~ N^2 per rebuild)", RuntimeWarning, stacklevel=2)
-    fns = partition.neighbor_list(
+    make_fns = lambda thr: partition.neighbor_list(  # noqa: E731
         disp, jnp.asarray(box), get_kernel(cfg.kernel).kappa * cfg.h_max + 0.5 * cfg.skin,
-        dr_threshold=0.5 * cfg.skin, capacity_multiplier=capacity_multiplier,
+        dr_threshold=thr, capacity_multiplier=capacity_multiplier,
         disable_cell_list=all_pairs, format=_fmt(cfg))
-    return NeighbourSearch(fns, cell_origin(cfg), cfg)
+    return NeighbourSearch(make_fns(0.5 * cfg.skin), cell_origin(cfg), cfg, make_fns(0.0))
 
 
 def rounded_capacity(occupancy: int, n: int, dense: bool, factor: float = 1.25) -> int:

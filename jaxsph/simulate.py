@@ -110,7 +110,8 @@ def make_step(cfg: Config):
     return init, step, rhs
 
 
-def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none"):
+def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
+               members: bool = False):
     """chunk(carry, nbrs, params, step0) -> (carry, nbrs, flags, first_bad_step).
 
     ``n_blocks`` blocks of ``cfg.rebuild_every`` steps.  ``checkpoint``: 'none',
@@ -118,6 +119,11 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none"):
     over groups of ~sqrt(n_blocks) blocks, each group and each block remat'ed: reverse
     mode stores ~2 sqrt(n_blocks) carries instead of n_blocks, for one extra forward
     pass; Griewank & Walther 2008, ch. 12) for reverse mode.
+
+    ``members=True``: carry, nbrs and params have a leading member axis (a sweep); the
+    steps are vmapped, and the neighbour lists of all members are rebuilt together
+    when any member needs it (one ``lax.cond`` outside the vmap).  Flags and
+    first_bad_step are then per member.
     """
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint={checkpoint!r}; choose one of {CHECKPOINTS}")
@@ -129,31 +135,49 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none"):
         step = jax.checkpoint(step)
     wrap = _wrap_periodic(cfg)
 
+    def steps(carry, nbrs, params, flags, first_bad, n):
+        """k steps with a fixed list: the guards, and the skin check against the build."""
+        ov = jnp.where(nbrs.did_buffer_overflow, OVERFLOW, 0).astype(jnp.uint8)
+        ref = nbrs.reference_position
+
+        def one(cc, _):
+            carry, flags, first_bad, n = cc
+            carry = step(carry, nbrs.idx, params)
+            moved = jnp.sum(disp(search.shift(carry.state.x), ref) ** 2, axis=-1)
+            f = _state_flags(carry.state, cfg)
+            f = f | jnp.where(jnp.any(moved > half_skin2), SKIN, 0).astype(jnp.uint8)
+            n = n + 1
+            first_bad = jnp.where((f != 0) & (first_bad < 0), n, first_bad)
+            return (carry, flags | f, first_bad, n), None
+
+        (carry, flags, first_bad, n), _ = lax.scan(
+            one, (carry, flags | ov, first_bad, n), None, length=k)
+        first_bad = jnp.where((ov != 0) & (first_bad < 0), n - k, first_bad)
+        return carry, flags, first_bad, n
+
     def chunk(carry, nbrs, params, step0):
         def block(c, _):
             carry, nbrs, flags, first_bad, n = c
             carry = wrap(carry)
             nbrs = search.update(carry.state.x, nbrs)
-            ov = jnp.where(nbrs.did_buffer_overflow, OVERFLOW, 0).astype(jnp.uint8)
-            ref = nbrs.reference_position
-
-            def one(cc, _):
-                carry, flags, first_bad, n = cc
-                carry = step(carry, nbrs.idx, params)
-                moved = jnp.sum(disp(search.shift(carry.state.x), ref) ** 2, axis=-1)
-                f = _state_flags(carry.state, cfg)
-                f = f | jnp.where(jnp.any(moved > half_skin2), SKIN, 0).astype(jnp.uint8)
-                n = n + 1
-                first_bad = jnp.where((f != 0) & (first_bad < 0), n, first_bad)
-                return (carry, flags | f, first_bad, n), None
-
-            (carry, flags, first_bad, n), _ = lax.scan(
-                one, (carry, flags | ov, first_bad, n), None, length=k)
-            first_bad = jnp.where((ov != 0) & (first_bad < 0), n - k, first_bad)
+            carry, flags, first_bad, n = steps(carry, nbrs, params, flags, first_bad, n)
             return (carry, nbrs, flags, first_bad, n), None
 
-        blk = jax.checkpoint(block) if checkpoint in ("block", "nested") else block
-        init = (carry, nbrs, jnp.zeros((), jnp.uint8), jnp.asarray(-1, jnp.int32),
+        def block_members(c, _):
+            carry, nbrs, flags, first_bad, n = c
+            carry = jax.vmap(wrap)(carry)
+            x = carry.state.x
+            need = jnp.any(jax.vmap(search.needs_update)(x, nbrs))
+            nbrs = lax.cond(need, lambda nb: lax.map(lambda a: search.rebuild(*a), (x, nb)),
+                            lambda nb: nb, nbrs)
+            carry, flags, first_bad, _ = jax.vmap(steps, in_axes=(0, 0, 0, 0, 0, None))(
+                carry, nbrs, params, flags, first_bad, n)
+            return (carry, nbrs, flags, first_bad, n + k), None
+
+        body = block_members if members else block
+        blk = jax.checkpoint(body) if checkpoint in ("block", "nested") else body
+        shape = (jax.tree_util.tree_leaves(params)[0].shape[0],) if members else ()
+        init = (carry, nbrs, jnp.zeros(shape, jnp.uint8), jnp.full(shape, -1, jnp.int32),
                 jnp.asarray(step0, jnp.int32))
         if checkpoint == "nested":
             c = _nested_scan(blk, init, n_blocks)

@@ -74,7 +74,7 @@ def test_cli_sweep_writes_member_axis(tmp_path, capsys):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == [
         "jaxsph: error: --param: unknown parameter 'alpah' (did you mean 'alpha'?); known: "
-        "h_factor, alpha, beta, phi_factor, c0, rho0, gamma, mu, gas_rt_m"]
+        "h_factor, alpha, beta, phi_factor, c0, rho0, gamma, mu, gas_rt_m, wall_D, wall_r0, shift_A, delta, p_background"]
 
 
 SHARDED = r"""
