@@ -181,12 +181,12 @@ class Scene:
         out = copy.deepcopy(self.raw)
         c = self.cfg
         out.setdefault("sph", {}).update(
-            kernel=c.kernel, smoothing=c.smoothing, h_factor=float(self.params.h_factor),
+            kernel=c.kernel, smoothing=c.smoothing, h_factor=_short(self.params.h_factor),
             symmetrisation=c.symmetrisation, grad_h=c.grad_h, density=c.density,
             pressure_gradient=c.pressure_gradient, integrator=c.integrator,
             skin=c.skin / max(c.h_max, 1e-300), rebuild_every=c.rebuild_every,
             neighbour_format=c.neighbour_format, dx=c.dx)
-        out.setdefault("eos", {}).update(c0=float(self.params.c0))
+        out.setdefault("eos", {}).update(c0=_short(self.params.c0))
         out.setdefault("time", {}).update(dt=self.dt, steps_per_frame=self.steps_per_frame,
                                           n_frames=self.n_frames)
         out["resolved"] = {"particles": self.n_particles, "h_max": c.h_max,
@@ -197,6 +197,12 @@ class Scene:
 
     def toml(self) -> str:
         return _toml.dumps(self.resolved())
+
+
+def _short(a) -> float:
+    """A parameter as the shortest decimal that round-trips in its own precision
+    (1.3, not float32's 1.2999999523162842)."""
+    return float(np.format_float_positional(np.asarray(a)[()], unique=True, trim="-"))
 
 
 def parse_override(text: str):

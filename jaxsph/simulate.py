@@ -485,4 +485,4 @@ class Simulation:
         raise SimulationError(
             f"run stopped at step {first_bad} (t = {t:.6g}): {describe_flags(flags)}; "
             f"{int(bad.sum())} particle(s): {plist}. The last good frame is in the output.",
-            step=first_bad, time=t, quantity=describe_flags(flags), particles=tuple(idx))
+            step=first_bad, time=t, quantity=describe_flags(flags), particles=tuple(int(i) for i in idx))
