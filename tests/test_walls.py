@@ -246,3 +246,30 @@ def test_ghost_on_a_periodic_axis_is_refused():
         "hi = [1.1, 1.0]", "hi = [1.1, 1.0]\nperiodic = [true, false]")
     with pytest.raises(SceneError, match=r"ghost\[0\].side: axis 0 is periodic"):
         loads(text, file="walls.toml")
+
+
+@pytest.mark.parametrize("variant, present", [
+    ("", set()),
+    ('wall_pressure = "adami"', {"wall_extrapolation"}),
+    ('boundary = "repulsive"', {"wall_repulsion"}),
+    ("ghost", {"ghost_walls"}),
+    ("ghost_repulsive", {"ghost_walls", "wall_repulsion"}),
+])
+def test_wall_terms_are_compiled_only_when_named(variant, present):
+    """The step of a scene with dummy walls holds no extrapolation, repulsion or image
+    pass; each wall model adds exactly its own (read from the jaxpr's named scopes)."""
+    from test_effects import _scopes
+    if variant.startswith("ghost"):
+        rep = "\nrepulsive = true" if variant == "ghost_repulsive" else ""
+        w = "".join(f'[[ghost]]\nside = "{s}"{rep}\n' for s in ("left", "right", "bottom"))
+        w += "[repulsion]\nD = 1.0\n" if rep else ""
+    else:
+        w = FRAME.format(layers=3, extra=variant)
+        w += "[repulsion]\nD = 1.0\n" if "repulsive" in variant else ""
+    sc = loads(TANK.format(effects="", vy=0.0, walls=w), file="walls.toml")
+    search = neighbours.make(sc.cfg, warn=False)
+    idx = search.allocate(sc.state.x).idx
+    jaxpr = jax.make_jaxpr(lambda s: make_rhs(sc.cfg)(s, sc.params, idx))(sc.state).jaxpr
+    scopes = _scopes(jaxpr)
+    for name in ("wall_extrapolation", "wall_repulsion", "ghost_walls"):
+        assert (name in scopes) == (name in present), (name, variant)
