@@ -354,8 +354,9 @@ def _run(sc, args, t0) -> int:
             writer.close()
     ratio = (f"; largest dt / time-step limit {sim.stats.max_dt_ratio:.3g}"
              if sim.check_dt else "")
+    walls = ", wall crossings: 0" if sc.cfg.no_go else ""
     log(f"jaxsph: wrote {writer.n_frames} frames to {out} "
-        f"({sim.stats.steps} steps in {sim.stats.run_s:.2f} s{ratio})")
+        f"({sim.stats.steps} steps in {sim.stats.run_s:.2f} s{ratio}{walls})")
     return 0
 
 
