@@ -116,9 +116,12 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
 
     ``n_blocks`` blocks of ``cfg.rebuild_every`` steps.  ``checkpoint``: 'none',
     'step' (remat every step), 'block' (remat every block) or 'nested' (an outer scan
-    over groups of ~sqrt(n_blocks) blocks, each group and each block remat'ed: reverse
-    mode stores ~2 sqrt(n_blocks) carries instead of n_blocks, for one extra forward
-    pass; Griewank & Walther 2008, ch. 12) for reverse mode.
+    over groups of ~sqrt(n_blocks) blocks, each group remat'ed, and every step inside
+    remat'ed: reverse mode stores ~sqrt(n_blocks) group carries plus one group's step
+    carries instead of every step's residuals, for one extra forward pass; Griewank &
+    Walther 2008, ch. 12) for reverse mode.  Measured (Taylor-Green, N = 2,500, T = 300,
+    one run): 'nested' grad/forward 5.1x at 0.043 GiB, 'step' 4.9x at 0.121 GiB; with
+    each block remat'ed instead of each step, 'nested' took 15.8x.
 
     ``members=True``: carry, nbrs and params have a leading member axis (a sweep); the
     steps are vmapped, and the neighbour lists of all members are rebuilt together
@@ -131,7 +134,7 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
     k = cfg.rebuild_every
     disp = displacement_fn(cfg)
     half_skin2 = (0.5 * cfg.skin) ** 2
-    if checkpoint == "step":
+    if checkpoint in ("step", "nested"):
         step = jax.checkpoint(step)
     wrap = _wrap_periodic(cfg)
 
@@ -175,7 +178,7 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
             return (carry, nbrs, flags, first_bad, n + k), None
 
         body = block_members if members else block
-        blk = jax.checkpoint(body) if checkpoint in ("block", "nested") else body
+        blk = jax.checkpoint(body) if checkpoint == "block" else body
         shape = (jax.tree_util.tree_leaves(params)[0].shape[0],) if members else ()
         init = (carry, nbrs, jnp.zeros(shape, jnp.uint8), jnp.full(shape, -1, jnp.int32),
                 jnp.asarray(step0, jnp.int32))
