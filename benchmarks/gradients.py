@@ -45,6 +45,8 @@ def main():
     ap.add_argument("--schemes", nargs="+", default=["none", "step", "block", "nested"])
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--max-gib", type=float, default=8.0)
+    ap.add_argument("--memory-only", action="store_true",
+                    help="compile and report memory, run nothing (times print as nan)")
     a = ap.parse_args()
     if a.quick:
         a.n, a.steps = 2500, [30, 300]
@@ -68,7 +70,7 @@ def main():
 
         with neighbours.quiet():
             fc = jax.jit(ke_fwd).lower(prm).compile()
-            t_f = _time(fc, (prm,), a.repeat)
+            t_f = float("nan") if a.memory_only else _time(fc, (prm,), a.repeat)
         m_f = _mem(fc)
         for cp in a.schemes:
             roll = simulate.make_rollout(cfg, search, T, checkpoint=cp)
@@ -80,7 +82,8 @@ def main():
             with neighbours.quiet():
                 gc = jax.jit(jax.value_and_grad(ke, has_aux=True)).lower(prm).compile()
                 m_g = _mem(gc)
-                t_g = _time(gc, (prm,), a.repeat) if m_g <= a.max_gib else float("nan")
+                run = m_g <= a.max_gib and not a.memory_only
+                t_g = _time(gc, (prm,), a.repeat) if run else float("nan")
             print(f"| {T} | {cp} | {t_f:.3f} | {t_g:.3f} | {t_g / t_f:.2f} | {m_f:.3f} | "
                   f"{m_g:.3f} |", flush=True)
 
