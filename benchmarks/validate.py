@@ -304,7 +304,8 @@ def tank_scene(wall, t_end, gap=1.0):
         new = text[:i] + block + text[j:]
     else:
         g = -(gap - 0.5) * dx
-        walls = TANK_WALLS[wall].format(g=g, gh=0.1 - g, r0=gap * dx)
+        # the force's range stays the particle spacing; the wall line moves
+        walls = TANK_WALLS[wall].format(g=g, gh=0.1 - g, r0=dx)
         new = text[:i] + walls.strip() + "\n\n" + text[j:]
     return loads(new, file=f"hydrostatic_tank[{wall}, gap {gap} dx]", t_end=t_end)
 

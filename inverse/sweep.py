@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxsph import neighbours, simulate
+from jaxsph import neighbours, simulate, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE
 
 from . import observables
@@ -83,10 +83,9 @@ SUMMARIES = {
 
 
 def _wall_crossing(s, cfg):
-    lo, hi = jnp.asarray(cfg.lo), jnp.asarray(cfg.hi)
-    free = ~jnp.asarray(cfg.periodic)
-    out = ((s.x < lo) | (s.x > hi)) & free
-    return jnp.any(out.any(-1) & (s.kind == 0))
+    """A fluid particle inside a wall's no-go box: the same test as the run's CROSSING
+    guard (:func:`jaxsph.walls.crossing_mask`)."""
+    return jnp.any(walls.crossing_mask(s.x, s.kind, cfg))
 
 
 @dataclass
