@@ -3,8 +3,9 @@
     python benchmarks/validate.py [--quick] [--only NAME ...] [--out DIR]
 
 For each case it prints: case, particles, metric, value, tolerance, pass, wall time, and
-writes the case's comparison plot (PNG) into ``DIR`` (default ``benchmarks/validation``)
-together with ``report.md`` (the same table in markdown) and ``report.json``.  ``--quick``
+writes the case's comparison plot (PNG) and rows (``NAME.json``, as soon as the case
+finishes) into ``DIR`` (default ``benchmarks/validation``), then ``report.md``: the
+table in markdown of every case whose rows are in ``DIR``.  ``--quick``
 runs the short versions (the default test suite asserts the same tolerances on them).
 
 Cases (scene files under ``cases/``; references in ``cases/reference`` or
@@ -513,24 +514,48 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(HERE, "validation"), help="plots and report")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
+    head = (f"Validation ({'quick' if args.quick else 'full'}), {time.strftime('%Y-%m-%d')}, "
+            f"{_cpu()}, jax {jax.__version__}, {jax.devices()[0].platform}")
     rows = []
     for name in args.only or REGISTRY:
         t0 = time.perf_counter()
         print(f"validate: {name} ...", file=sys.stderr, flush=True)
-        rows += REGISTRY[name](args.quick, args.out)
+        new = REGISTRY[name](args.quick, args.out)
+        rows += new
         print(f"validate: {name} done in {time.perf_counter() - t0:.1f} s", file=sys.stderr,
               flush=True)
+        _save(args.out, name, head, new)  # each case as it finishes: nothing lost
     print(table(rows))
-    head = (f"Validation ({'quick' if args.quick else 'full'}), {time.strftime('%Y-%m-%d')}, "
-            f"{platform.processor() or platform.machine()}, jax {jax.__version__}, "
-            f"{jax.devices()[0].platform}")
+    merged = _merge(args.out, head)  # with earlier cases' files (e.g. an --only re-run)
     with open(os.path.join(args.out, "report.md"), "w") as fh:
-        fh.write(f"{head}\n\n{table(rows, md=True)}\n")
-    with open(os.path.join(args.out, "report.json"), "w") as fh:
-        json.dump({"header": head, "rows": rows}, fh, indent=1,
-                  default=lambda o: o.item() if hasattr(o, "item") else str(o))
+        fh.write(f"{head}\n\n{table(merged, md=True)}\n")
     failed = [r for r in rows if r["passed"] is False]
     return 1 if failed else 0
+
+
+def _cpu():
+    try:
+        for ln in open("/proc/cpuinfo"):
+            if ln.startswith("model name"):
+                return ln.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _save(out, name, head, rows):
+    with open(os.path.join(out, f"{name}.json"), "w") as fh:
+        json.dump({"header": head, "rows": rows}, fh, indent=1,
+                  default=lambda o: o.item() if hasattr(o, "item") else str(o))
+
+
+def _merge(out, head):
+    rows = []
+    for name in REGISTRY:
+        p = os.path.join(out, f"{name}.json")
+        if os.path.exists(p):
+            rows += json.load(open(p))["rows"]
+    return rows
 
 
 if __name__ == "__main__":
