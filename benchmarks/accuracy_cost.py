@@ -39,6 +39,7 @@ import json
 import math
 import os
 import platform
+import re
 import resource
 import subprocess
 import sys
@@ -426,7 +427,7 @@ def orders(rows, case):
 
 
 def precision_ratios(rows, case):
-    """[(config-without-dtype, N, t64/t32, err32, err64)] for pairs differing in dtype."""
+    """[(config-without-dtype, N, wall t64/t32, err32, err64, compile ratio, cpu ratio)]."""
     rs = ok_rows(rows, case)
     by = {}
     for r in rs:
@@ -439,74 +440,135 @@ def precision_ratios(rows, case):
             out.append((b["label"].replace("dtype=float64", "").strip(",") or "baseline",
                         int(_f(a["particles"])), _f(b["wall_per_t"]) / _f(a["wall_per_t"]),
                         _f(a["error"]), _f(b["error"]),
-                        _f(b["compile_s"]) / max(_f(a["compile_s"]), 1e-9)))
+                        _f(b["compile_s"]) / max(_f(a["compile_s"]), 1e-9),
+                        _f(b.get("cpu_per_t")) / _f(a.get("cpu_per_t"))))
     return sorted(out, key=lambda x: x[1])
 
 
+LEVELS = (0.002, 0.005, 0.01, 0.05, 0.10)
+
+
+def _order_pair(case, ns, es):
+    """The local order from the two finest resolutions."""
+    if len(ns) < 2 or not (es[-1] > 0 and es[-2] > 0):
+        return float("nan")
+    return math.log(es[-1] / es[-2]) / math.log(dx_of(case, ns[-1]) / dx_of(case, ns[-2]))
+
+
+def _median(xs):
+    xs = [x for x in xs if np.isfinite(x)]
+    return float(np.median(xs)) if xs else float("nan")
+
+
+def grad_ratios(table: str) -> dict:
+    """{T: {scheme: (grad/fwd, grad GiB)}} from gradients.py's markdown table."""
+    out = {}
+    for ln in table.splitlines():
+        c = [x.strip() for x in ln.strip().strip("|").split("|")]
+        if len(c) == 7 and c[0].isdigit():
+            try:
+                out.setdefault(int(c[0]), {})[c[1]] = (float(c[4]), float(c[6]))
+            except ValueError:
+                pass
+    return out
+
+
 def summary(rows, header, mode, grad_table, out_dir, wall_total):
+    ran = sum(r.get("status") == "ok" for r in rows)
     L = [f"# Accuracy against cost ({mode})", "", header, "",
-         f"Rows: {len(rows)} ({sum(r.get('status') == 'ok' for r in rows)} ran to the end); "
-         f"study wall time {wall_total / 60:.1f} min.  Time = wall seconds per simulated time "
-         "unit after compilation, on the device above (noisy: the 2 cores are shared; "
-         "compare ratios within this table).  Files: [results.csv](results.csv)"
+         f"Rows: {len(rows)} ({ran} ran to the end, {len(rows) - ran} did not); study wall "
+         f"time {wall_total / 60:.1f} min.  Cost = wall seconds per simulated time unit after "
+         "compilation (re-compilations after a neighbour-list growth excluded), on the device "
+         "above; 'cpu' = the process's CPU seconds likewise.  The 2 cores are shared with "
+         "other work (see the load average), so single timings scatter by up to 2x: compare "
+         "ratios and medians.  Files: [results.csv](results.csv)"
          + (", [gradients.md](gradients.md)" if grad_table else "") + ".", ""]
+    # headline
+    H = ["## Key numbers", "", "| case | baseline order p (fit / finest pair) | cheapest "
+         "<= 1% | cheapest <= 5% | cheapest <= 10% | float64/float32 time (median, wall / "
+         "cpu) |", "|---|---|---|---|---|---|"]
+    body = []
     for case in CASES:
         if not any(r["case"] == case for r in rows):
             continue
         info = CASES[case]
-        L += [f"## {case}", "", f"Metric: {info['metric']}; resolution n = {info['n_name']}; "
-              f"baseline: `{info['file']}` "
-              f"({', '.join(f'{k}={v}' for k, v in info['base'].items())}).", ""]
-        if os.path.exists(os.path.join(out_dir, f"pareto_{case}.png")):
-            L += [f"![{case}](pareto_{case}.png)", ""]
         od = orders(rows, case)
-        if od:
-            L += ["Measured convergence order p (error ~ dx^p, least squares over the "
-                  "series):", "", "| series | p | n | error |", "|---|---|---|---|"]
-            for s, (p, ns, es) in od.items():
-                L.append(f"| {s} | {p:.2f} | {' '.join(map(str, ns))} | "
-                         f"{' '.join(f'{e:.3g}' for e in es)} |")
-            L.append("")
-        L += ["Cheapest configuration reaching each error level:", "",
-              "| error <= | configuration | N | error | s per time unit | compile s |",
-              "|---|---|---|---|---|---|"]
+        pr = precision_ratios(rows, case)
+        b = od.get("baseline")
+        cells = []
         for lev in (0.01, 0.05, 0.10):
             r = cheapest(rows, case, lev)
-            L.append(f"| {lev:.0%} | none reached |  |  |  |  |" if r is None else
-                     f"| {lev:.0%} | {r['label']} | {r['particles']} | {_f(r['error']):.3g} | "
-                     f"{_f(r['wall_per_t']):.3g} | {_f(r['compile_s']):.1f} |")
-        L.append("")
-        pr = precision_ratios(rows, case)
+            cells.append("none" if r is None else
+                         f"{r['label']} (N={r['particles']}, {_f(r['wall_per_t']):.3g} s)")
+        H.append(f"| {case} | " + (f"{b[0]:.2f} / {_order_pair(case, b[1], b[2]):.2f}"
+                                    if b else "-") + " | " + " | ".join(cells) + " | "
+                 + (f"{_median([p[2] for p in pr]):.2f} / {_median([p[6] for p in pr]):.2f}"
+                    if pr else "-") + " |")
+        body += [f"## {case}", "", f"Metric: {info['metric']}; resolution n = {info['n_name']}; "
+                 f"baseline: `cases/{info['file']}` "
+                 f"({', '.join(f'{k}={v}' for k, v in info['base'].items())}); labels give "
+                 "what differs from it.", ""]
+        if os.path.exists(os.path.join(out_dir, f"pareto_{case}.png")):
+            body += [f"![{case}](pareto_{case}.png)", ""]
+        if od:
+            body += ["Measured convergence order p (error ~ dx^p): least squares over the "
+                     "series, and from its two finest resolutions:", "",
+                     "| series | p (fit) | p (finest pair) | n | error |", "|---|---|---|---|---|"]
+            for s, (p, ns, es) in od.items():
+                body.append(f"| {s} | {p:.2f} | {_order_pair(case, ns, es):.2f} | "
+                            f"{' '.join(map(str, ns))} | {' '.join(f'{e:.3g}' for e in es)} |")
+            body.append("")
+        body += ["Cheapest configuration reaching each error level (in this case's metric):",
+                 "", "| error <= | configuration | N | error | s per time unit | compile s |",
+                 "|---|---|---|---|---|---|"]
+        for lev in LEVELS:
+            r = cheapest(rows, case, lev)
+            body.append(f"| {lev:.1%} | none reached |  |  |  |  |" if r is None else
+                        f"| {lev:.1%} | {r['label']} | {r['particles']} | {_f(r['error']):.3g} "
+                        f"| {_f(r['wall_per_t']):.3g} | {_f(r['compile_s']):.1f} |")
+        body.append("")
         if pr:
-            L += ["float64 against float32 (same configuration):", "",
-                  "| configuration | N | time f64/f32 | compile f64/f32 | error f32 | "
-                  "error f64 |", "|---|---|---|---|---|---|"]
-            for lab, n, ratio, e32, e64, cr in pr:
-                L.append(f"| {lab} | {n} | {ratio:.2f} | {cr:.2f} | {e32:.3g} | {e64:.3g} |")
-            L.append("")
-        front = [r for r, f in zip(ok_rows(rows, case),
-                                   pareto_front([_f(r["wall_per_t"]) for r in ok_rows(rows, case)],
-                                                [_f(r["error"]) for r in ok_rows(rows, case)]))
-                 if f]
-        L += ["Pareto front (cheapest first):", "", "| configuration | N | error | "
-              "s per time unit |", "|---|---|---|---|"]
-        for r in sorted(front, key=lambda r: _f(r["wall_per_t"])):
-            L.append(f"| {r['label']} | {r['particles']} | {_f(r['error']):.3g} | "
-                     f"{_f(r['wall_per_t']):.3g} |")
-        L.append("")
+            body += ["float64 against float32 (same configuration otherwise):", "",
+                     "| configuration | N | wall f64/f32 | cpu f64/f32 | compile f64/f32 | "
+                     "error f32 | error f64 |", "|---|---|---|---|---|---|---|"]
+            for lab, n, ratio, e32, e64, cr, cpu in pr:
+                body.append(f"| {lab} | {n} | {ratio:.2f} | {cpu:.2f} | {cr:.2f} | {e32:.3g} | "
+                            f"{e64:.3g} |")
+            body.append("")
+        rs = ok_rows(rows, case)
+        front = pareto_front([_f(r["wall_per_t"]) for r in rs], [_f(r["error"]) for r in rs])
+        body += ["Pareto front (cheapest first):", "",
+                 "| configuration | N | error | s per time unit | cpu s per time unit | steps |"
+                 " peak RSS MiB |", "|---|---|---|---|---|---|---|"]
+        for r in sorted((r for r, f in zip(rs, front) if f), key=lambda r: _f(r["wall_per_t"])):
+            body.append(f"| {r['label']} | {r['particles']} | {_f(r['error']):.3g} | "
+                        f"{_f(r['wall_per_t']):.3g} | {_f(r.get('cpu_per_t')):.3g} | "
+                        f"{r['steps']} | {r['rss_mib']} |")
+        body.append("")
         bad = [r for r in rows if r["case"] == case and r.get("status") != "ok"]
         if bad:
-            L += ["Runs that did not finish:", "", "| configuration | status | message |",
-                  "|---|---|---|"]
+            body += ["Runs that did not finish (a row each, not a crash):", "",
+                     "| configuration | status | message |", "|---|---|---|"]
             for r in bad:
-                msg = str(r.get("message", "")).replace("|", "/")[:160]
-                L.append(f"| {r['label']} | {r['status']} | {msg} |")
-            L.append("")
+                msg = str(r.get("message", "")).replace("|", "/")[:200]
+                body.append(f"| {r['label']} | {r['status']} | {msg} |")
+            body.append("")
+    L += H + [""]
+    if grad_table:
+        g = grad_ratios(grad_table)
+        if g:
+            T = max(g)
+            L += [f"Gradient of the loss against the forward run (T = {T} steps, "
+                  "`benchmarks/gradients.py`, last section): " + ", ".join(
+                      f"{k} {v[0]:.1f}x time, {v[1]:.3g} GiB" for k, v in g[T].items()) + ".",
+                  ""]
+    L += body
     if grad_table:
         L += ["## Gradients against the forward run", "",
               "From `benchmarks/gradients.py` (2D Taylor-Green, float32, loss = final kinetic "
               "energy, gradient with respect to all Params); checkpointing schemes none / "
-              "step / block / nested; GiB = XLA's compiled estimate.", "", grad_table, ""]
+              "step / block / nested; GiB = XLA's compiled estimate (temp + arguments + "
+              "outputs).", "", grad_table, ""]
     return "\n".join(L) + "\n"
 
 
@@ -527,7 +589,7 @@ def header_line():
 
 def gradients_table(quick, timeout):
     args = ["--n", "625", "--steps", "20", "100"] if quick else \
-        ["--n", "2500", "--steps", "30", "300", "1000"]
+        ["--n", "2500", "--steps", "30", "300", "--max-gib", "4"]
     try:
         r = subprocess.run([sys.executable, os.path.join(HERE, "gradients.py"), *args],
                            capture_output=True, text=True, cwd=ROOT, timeout=timeout)
@@ -599,8 +661,15 @@ def main(argv=None):
             fh.write(f"# Gradient against forward cost\n\n{header}\n\n{grad}\n")
     elif os.path.exists(gpath):
         grad = open(gpath).read().split("\n\n", 2)[-1].strip()
-    with open(os.path.join(out, "summary.md"), "w") as fh:
-        fh.write(summary(rows, header, mode, grad, out, time.perf_counter() - t0))
+    wall_total = time.perf_counter() - t0
+    spath = os.path.join(out, "summary.md")
+    if a.only_summary and os.path.exists(spath):  # keep the measured run's header
+        old = open(spath).read()
+        m = re.search(r"study wall time ([0-9.]+) min", old)
+        wall_total = float(m.group(1)) * 60 if m else float("nan")
+        header = old.split("\n\n", 2)[1] if old.count("\n\n") >= 2 else header
+    with open(spath, "w") as fh:
+        fh.write(summary(rows, header, mode, grad, out, wall_total))
     print(f"wrote {out}/results.csv, summary.md, pareto_*.png", flush=True)
     return 0
 
