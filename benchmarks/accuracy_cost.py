@@ -2,6 +2,7 @@
 
     python benchmarks/accuracy_cost.py [--quick] [--cases sod taylor_green poiseuille]
                                        [--out DIR] [--no-gradients] [--timeout S]
+    python benchmarks/accuracy_cost.py [--quick] --only-summary | --rerun-flagged
 
 Cases (the validation report's metrics, :mod:`benchmarks.validate`):
 
@@ -18,10 +19,12 @@ Plan: one factor at a time around each case's baseline (the case file), plus res
 series (3 to 5 resolutions) for every kernel and for the schemes of interest.  Each row
 runs in its own subprocess (float32 rows never see x64 mode; peak RSS is the row's own),
 one after another.  A row records the error, the wall time per simulated time unit after
-compilation (``Simulation.stats.run_s / t_end`` less any re-compilation; the per-frame
-``Simulation.aux`` evaluation is switched off, the metrics need only x and v, and Sod's
-re-summed density is evaluated once after the run), the process CPU time likewise, the
-compile time, the peak RSS of the
+compilation (the compiled chunks whose result was kept, over t_end: a chunk that
+overflowed the neighbour list or moved a particle past the skin is re-run by
+``Simulation.run`` after a re-allocation and re-compilation, and that one-off cost goes to
+``oneoff_s``; the per-frame ``Simulation.aux`` evaluation is switched off, the metrics
+need only x and v, and Sod's re-summed density is evaluated once after the run), the
+process CPU time likewise, the compile time, the peak RSS of the
 process and XLA's estimate for the compiled chunk (temp + arguments + outputs), the
 particle count and the steps.  A run that fails is a row with its error message.
 
@@ -170,7 +173,8 @@ def run_row(spec: dict) -> dict:
     case, c, quick = spec["case"], spec["config"], spec.get("quick", False)
     out = dict(case=case, label=label(case, c), series=series_key(case, c), **c,
                particles="", fluid="", steps="", dt="", t_end="", error="", wall_s="",
-               wall_per_t="", cpu_s="", cpu_per_t="", reallocs="", compile_s="", rss_mib="", xla_mib="", k_used="", status="ok",
+               wall_per_t="", cpu_s="", cpu_per_t="", reallocs="", k0="", oneoff_s="",
+               compile_s="", rss_mib="", xla_mib="", k_used="", status="ok",
                message="")
     import warnings
     caught = warnings.catch_warnings(record=True)
@@ -211,17 +215,35 @@ def run_row(spec: dict) -> dict:
         # not compiled as one) for every frame; at these sizes that costs more than the
         # frame's steps, so it is left out of the timed run and done once at the end.
         sim.aux = lambda state: None
-        c0, cpu0 = sim.stats.compile_s, time.process_time()
+        # Time only the compiled chunks whose result was kept: a chunk that overflowed the
+        # neighbour list (or moved a particle past the skin) is re-run after a
+        # re-allocation and re-compilation; that one-off cost is recorded apart.
+        import jax as _jax
+        from jaxsph.simulate import OVERFLOW, SKIN as SKIN_FLAG
+        kept = [0.0, 0.0]
+        advance = sim._advance
+
+        def timed(step, dt):
+            w, c = time.perf_counter(), time.process_time()
+            res = _jax.block_until_ready(advance(step, dt))
+            if not int(res[2]) & (OVERFLOW | SKIN_FLAG):
+                kept[0] += time.perf_counter() - w
+                kept[1] += time.process_time() - c
+            return res
+
+        sim._advance = timed
+        k0 = int(sim.cfg.rebuild_every)
+        w0, cpu0 = time.perf_counter(), time.process_time()
         try:
             sim.run(writer=writer)
         except SimulationError as e:
             out.update(status="simulation_error", message=str(e).splitlines()[0][:300])
         st = sim.stats
-        recompile = st.compile_s - c0  # neighbour-list growth or a shorter rebuild interval
-        run_s = max(st.run_s - recompile, 0.0)
+        run_s = kept[0]
         out.update(steps=st.steps, compile_s=round(st.compile_s, 3), wall_s=round(run_s, 4),
-                   cpu_s=round(time.process_time() - cpu0, 4), reallocs=st.reallocations,
-                   k_used=int(sim.cfg.rebuild_every))
+                   cpu_s=round(kept[1], 4), reallocs=st.reallocations, k0=k0,
+                   k_used=int(sim.cfg.rebuild_every),
+                   oneoff_s=round(time.perf_counter() - w0 - run_s, 3))
         if out["status"] == "ok" and case == "sod":  # the density re-summed at the end
             aux = Simulation.aux(sim, sim.carry.state)
             frames[-1] = (frames[-1][0], frames[-1][1], {"rho": np.asarray(aux.rho)})
@@ -345,7 +367,7 @@ def _f(x):
 
 
 COLUMNS = ["case", "label", "series", *FACTORS, "status", "error", "wall_per_t", "wall_s",
-           "cpu_per_t", "cpu_s", "reallocs", "compile_s", "rss_mib", "xla_mib", "particles", "fluid", "steps", "dt", "t_end",
+           "cpu_per_t", "cpu_s", "oneoff_s", "reallocs", "k0", "compile_s", "rss_mib", "xla_mib", "particles", "fluid", "steps", "dt", "t_end",
            "k_used", "message"]
 
 
@@ -481,7 +503,9 @@ def summary(rows, header, mode, grad_table, out_dir, wall_total):
          "compilation (re-compilations after a neighbour-list growth excluded), on the device "
          "above; 'cpu' = the process's CPU seconds likewise.  The 2 cores are shared with "
          "other work (see the load average), so single timings scatter by up to 2x: compare "
-         "ratios and medians.  Files: [results.csv](results.csv)"
+         "ratios and medians.  A one-off neighbour-list re-allocation (with its "
+         "re-compilation and the re-run chunk) is in the CSV's `oneoff_s`, not in the "
+         "per-unit cost.  Files: [results.csv](results.csv)"
          + (", [gradients.md](gradients.md)" if grad_table else "") + ".", ""]
     # headline
     H = ["## Key numbers", "", "| case | baseline order p (fit / finest pair) | cheapest "
@@ -572,6 +596,23 @@ def summary(rows, header, mode, grad_table, out_dir, wall_total):
     return "\n".join(L) + "\n"
 
 
+def _config(r: dict) -> dict:
+    """A configuration dict from a CSV row."""
+    c = {k: r[k] for k in FACTORS}
+    c["n"], c["rebuild"] = int(_f(c["n"])), int(_f(c["rebuild"]))
+    c["h_factor"], c["cfl"] = _f(c["h_factor"]), _f(c["cfl"])
+    c["grad_h"] = str(c["grad_h"]) in ("True", "true", "1")
+    return c
+
+
+def _k0(case: str, c: dict) -> int:
+    """The rebuild interval the scene starts with."""
+    from jaxsph.scene import load
+    sc = load(os.path.join(CASES_DIR, CASES[case]["file"]), overrides(case, c),
+              t_end=CASES[case]["t_end"])
+    return int(sc.cfg.rebuild_every)
+
+
 def header_line():
     import jax
     cpu = platform.processor() or platform.machine()
@@ -611,6 +652,10 @@ def main(argv=None):
     ap.add_argument("--no-gradients", action="store_true")
     ap.add_argument("--only-summary", action="store_true",
                     help="re-plot and re-summarise an existing results.csv")
+    ap.add_argument("--rerun-flagged", action="store_true",
+                    help="re-run rows of an existing results.csv that re-allocated the "
+                         "neighbour list or shortened the rebuild interval, timed the old "
+                         "way (no oneoff_s column), then re-summarise")
     ap.add_argument("--limit", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--row", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -624,9 +669,20 @@ def main(argv=None):
     header = header_line()
     csv_path = os.path.join(out, "results.csv")
     t0 = time.perf_counter()
-    if a.only_summary:
+    if a.only_summary or a.rerun_flagged:
         rows = read_csv(csv_path)
-    else:
+    if a.rerun_flagged:  # rows timed before one-off costs were kept apart (no oneoff_s)
+        for i, r in enumerate(rows):
+            if r.get("oneoff_s", "") != "" or r.get("status") != "ok":
+                continue
+            cfg = _config(r)
+            if int(_f(r["reallocs"]) or 0) > 0 or int(_f(r["k_used"])) < _k0(r["case"], cfg):
+                sp = dict(case=r["case"], config=cfg, quick=a.quick)
+                rows[i] = run_subprocess(sp, a.timeout)
+                write_csv(rows, csv_path)
+                print(f"re-ran {r['case']} {r['label']}: t/T {_f(r['wall_per_t']):.3g} -> "
+                      f"{_f(rows[i].get('wall_per_t')):.3g} s", flush=True)
+    elif not a.only_summary:
         specs = [dict(case=c, config=cfg, quick=a.quick) for c in a.cases
                  for cfg in plan(c, a.quick)]
         if a.limit:
@@ -651,23 +707,27 @@ def main(argv=None):
             r[k] = int(_f(r[k]))
         r["grad_h"] = str(r["grad_h"]) in ("True", "true", "1")
         r["label"], r["series"] = label(r["case"], r), series_key(r["case"], r)
+    spath = os.path.join(out, "summary.md")
+    previous = None
+    if (a.only_summary or a.rerun_flagged) and os.path.exists(spath):
+        previous = open(spath).read()  # keep the measured run's header and duration
+        if previous.count("\n\n") >= 2:
+            header = previous.split("\n\n", 2)[1]
     for case in a.cases:
         plot_pareto(rows, case, os.path.join(out, f"pareto_{case}.png"), header)
     grad = None
     gpath = os.path.join(out, "gradients.md")
-    if not a.no_gradients and not a.only_summary:
+    if not (a.no_gradients or a.only_summary or a.rerun_flagged):
         grad = gradients_table(a.quick, 1800)
         with open(gpath, "w") as fh:
             fh.write(f"# Gradient against forward cost\n\n{header}\n\n{grad}\n")
     elif os.path.exists(gpath):
         grad = open(gpath).read().split("\n\n", 2)[-1].strip()
     wall_total = time.perf_counter() - t0
-    spath = os.path.join(out, "summary.md")
-    if a.only_summary and os.path.exists(spath):  # keep the measured run's header
-        old = open(spath).read()
-        m = re.search(r"study wall time ([0-9.]+) min", old)
-        wall_total = float(m.group(1)) * 60 if m else float("nan")
-        header = old.split("\n\n", 2)[1] if old.count("\n\n") >= 2 else header
+    if previous is not None:
+        m = re.search(r"study wall time ([0-9.]+) min", previous)
+        wall_total = (float(m.group(1)) * 60 if m else float("nan")) + \
+            (wall_total if a.rerun_flagged else 0.0)
     with open(spath, "w") as fh:
         fh.write(summary(rows, header, mode, grad, out, wall_total))
     print(f"wrote {out}/results.csv, summary.md, pareto_*.png", flush=True)

@@ -42,13 +42,14 @@ def test_two_tiny_rows_and_csv(tmp_path):
     assert ok["status"] == "ok", ok["message"]
     assert ok["particles"] == 144 and ok["steps"] > 0 and ok["error"] > 0
     assert ok["wall_per_t"] > 0 and ok["compile_s"] > 0 and ok["rss_mib"] > 0
+    assert ok["oneoff_s"] >= 0 and ok["k_used"] >= 1
     assert bad["status"] == "scene_error" and "grad-h" in bad["message"]
     path = tmp_path / "results.csv"
     A.write_csv(rows, path)
     with open(path) as fh:
         back = list(csv.DictReader(fh))
     assert list(back[0]) == A.COLUMNS
-    for col in ("error", "wall_per_t", "compile_s", "rss_mib", "particles", "steps",
+    for col in ("error", "wall_per_t", "cpu_per_t", "oneoff_s", "compile_s", "rss_mib", "particles", "steps",
                 "kernel", "dtype", "integrator", "density", "status", "message"):
         assert col in A.COLUMNS
     assert back[1]["status"] == "scene_error"
