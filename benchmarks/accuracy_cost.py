@@ -401,8 +401,8 @@ def plot_pareto(rows, case, path, header):
     front = pareto_front(cost, err)
     fig, ax = plt.subplots(figsize=(9, 6.5))
     kinds = sorted({r["series"].split("=")[0].split(",")[0] for r in rs})
-    cmap = plt.get_cmap("tab10")
-    colour = {k: cmap(i % 10) for i, k in enumerate(kinds)}
+    cmap = plt.get_cmap("tab20")
+    colour = {k: cmap((2 * i) % 20 + (i >= 10)) for i, k in enumerate(kinds)}
     for r, c_, e_, fr in zip(rs, cost, err, front):
         k = r["series"].split("=")[0].split(",")[0]
         ax.loglog(c_, e_, "o" if r["dtype"] == "float64" else "s", ms=5, color=colour[k],
@@ -584,7 +584,9 @@ def summary(rows, header, mode, grad_table, out_dir, wall_total):
             T = max(g)
             L += [f"Gradient of the loss against the forward run (T = {T} steps, "
                   "`benchmarks/gradients.py`, last section): " + ", ".join(
-                      f"{k} {v[0]:.1f}x time, {v[1]:.3g} GiB" for k, v in g[T].items()) + ".",
+                      (f"{k} {v[0]:.1f}x time, {v[1]:.3g} GiB" if np.isfinite(v[0]) else
+                       f"{k} not timed ({v[1]:.3g} GiB estimated, over --max-gib)")
+                      for k, v in g[T].items()) + ".",
                   ""]
     L += body
     if grad_table:

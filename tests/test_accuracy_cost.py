@@ -34,8 +34,8 @@ def test_convergence_order_synthetic():
 def test_two_tiny_rows_and_csv(tmp_path):
     base = A.CASES["taylor_green"]["base"]
     rows = [A.run_row(dict(case="taylor_green", quick=True, config=dict(base, n=12))),
-            # a scene error is a row with its message, not a crash (too few layers
-            # is impossible here: ask for an unknown kernel-free failure instead)
+            # a scene error (grad-h needs variable h and a summation density) is a row
+            # with its message, not a crash
             A.run_row(dict(case="taylor_green", quick=True,
                            config=dict(base, n=12, smoothing="constant", grad_h=True)))]
     ok, bad = rows
