@@ -324,7 +324,15 @@ class Simulation:
         if resume is not None:
             self.carry = carry_from_arrays(self.carry, resume["carry"])
         self._compile()
-        self._diag = jax.jit(lambda s, p, idx: self._rhs(s, p, idx)[1])
+        self._make_diag()
+
+    def _make_diag(self):
+        """The output diagnostics (neighbour update + right-hand side) as one compiled
+        program; rebuilt whenever the neighbour search changes.  (Run eagerly, the update
+        cost 0.6 to 2 s per frame and dominated runs with frequent output.)"""
+        search, rhs = self.search, self._rhs
+        self._diag_search = search
+        self._diag = jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
 
     def _compile(self):
         t = _time.perf_counter()
@@ -360,9 +368,10 @@ class Simulation:
 
     def aux(self, state):
         """Density (re-summed at the current positions), pressure, h for output."""
+        if self._diag_search is not self.search:
+            self._make_diag()
         with neighbours.quiet():
-            nbrs = self.search.update(state.x, self.nbrs)
-            return self._diag(state, self.params, nbrs.idx)
+            return self._diag(state, self.params, self.nbrs)
 
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
