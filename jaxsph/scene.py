@@ -471,12 +471,18 @@ def _build(raw: dict, file: str) -> Scene:
     from .kernels import get as get_kernel
     kappa = get_kernel(kernel).kappa
     for i, b in enumerate(blocks):
+        # the support the wall must fill: kappa h_max (constant h), or kappa times the
+        # largest h its own spacing allows (variable h)
+        reach = kappa * (h_max if smoothing == "constant" else h_max_factor * h_factor * b.dx)
         if (b.layers is not None and b.model.type == "dummy"
-                and b.layers * b.dx < kappa * h_max * (1 - 1e-9)):
-            need = math.ceil(kappa * h_max / b.dx - 1e-9)
+                and b.layers * b.dx < reach * (1 - 1e-9)):
+            need = math.ceil(reach / b.dx - 1e-9)
+            fix = f"use layers = {need}" if "layers" in blocks_raw[i] or blocks_raw[i].get(
+                "shape") == "frame" else f"make the box {need} rows of dx thick"
             raise SceneError(f"{b.layers} rows of dummy particles (depth {b.layers * b.dx:.4g}) "
-                             f"do not fill the kernel support kappa h = {kappa * h_max:.4g}: "
-                             f"use layers = {need}", file=file, key=f"block[{i}].layers")
+                             f"do not fill the kernel support kappa h = {reach:.4g}: "
+                             f"{fix}", file=file, key=f"block[{i}]" + (
+                                 ".layers" if "use layers" in fix else ""))
     if ghosts and grad_h:
         raise SceneError("ghost walls are not implemented with grad-h terms", file=file,
                          key="ghost")
@@ -710,8 +716,13 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
         raise t.err("energy", "give either pressure or energy, not both")
     if model is not None:
         model = dataclasses.replace(model, name=name)
-    return Block(name, kind, x, dx, rho, v, p, u, model, no_go,
-                 shape_layers if shape == "frame" else None, hydro)
+    if shape == "frame":
+        rows = shape_layers
+    elif shape == "box" and kind != 0:  # rows across the box's thinnest axis
+        rows = int(round(min(b_ - a_ for a_, b_ in zip(blo, bhi)) / dx))
+    else:
+        rows = None
+    return Block(name, kind, x, dx, rho, v, p, u, model, no_go, rows, hydro)
 
 
 def _hydrostatic(b, i, eos_name, prm, file):

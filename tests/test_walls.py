@@ -273,3 +273,13 @@ def test_wall_terms_are_compiled_only_when_named(variant, present):
     scopes = _scopes(jaxpr)
     for name in ("wall_extrapolation", "wall_repulsion", "ghost_walls"):
         assert (name in scopes) == (name in present), (name, variant)
+
+
+def test_a_box_wall_too_thin_for_the_kernel_is_refused():
+    """Box-shaped dummy walls (channel plates) must also fill the support: 2 rows of the
+    quintic spline's 3.9 dx."""
+    with pytest.raises(SceneError, match=r"block\[1\]: 2 rows of dummy particles .* make the "
+                                         r"box 4 rows of dx thick"):
+        from jaxsph.scene import load
+        load("cases/poiseuille_2d.toml", ["block.1.lo=[0.0, -5.0e-5]",
+                                          "domain.lo=[0.0, -5.0e-5]"])
