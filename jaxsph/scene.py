@@ -472,8 +472,8 @@ def _build(raw: dict, file: str) -> Scene:
     kappa = get_kernel(kernel).kappa
     for i, b in enumerate(blocks):
         # the support the wall must fill: kappa h_max (constant h), or kappa times the
-        # largest h its own spacing allows (variable h)
-        reach = kappa * (h_max if smoothing == "constant" else h_max_factor * h_factor * b.dx)
+        # initial h of its own spacing (variable h; the flow may raise it later)
+        reach = kappa * (h_max if smoothing == "constant" else h_factor * b.dx)
         if (b.layers is not None and b.model.type == "dummy"
                 and b.layers * b.dx < reach * (1 - 1e-9)):
             need = math.ceil(reach / b.dx - 1e-9)
