@@ -89,8 +89,8 @@ def _shock(name, path, left, right, overrides, tol, out, label, extra_rows=None)
     ex = exact.sample(left, right, x, t, gamma=float(sc.params.gamma))
     l1 = validation.riemann_l1(x, {"rho": aux["rho"][f], "u": s["v"][f, 0],
                                    "p": aux["p"][f]}, ex)
-    rows = [row(name, sc.n_particles, "L1(rho)", l1["rho"], tol, tol is None or
-                l1["rho"] <= tol, wall, label),
+    rows = [row(name, sc.n_particles, "L1(rho)", l1["rho"], tol,
+                None if tol is None else bool(l1["rho"] <= tol), wall, label),
             row(name, sc.n_particles, "L1(u)", l1["u"], None, None, wall),
             row(name, sc.n_particles, "L1(p)", l1["p"], None, None, wall)]
     if out:
