@@ -69,12 +69,7 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
     cfg = sc.cfg.replace(rebuild_every=k)
     search = neighbours.make(cfg, warn=False)
     n = sc.state.n
-    nb = search.allocate(sc.state.x)
-    cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
-                                      cfg.neighbour_format == "dense", capacity_factor)
-    if cfg.neighbour_format == "dense":  # jax-md's rebuilt rows are at most N wide
-        cap = min(cap, n)
-    nbrs = neighbours.with_capacity(nb, cap, n)
+    nbrs = neighbours.allocate_with_room(search, sc.state.x, capacity_factor)
     init, _, _ = simulate.make_step(cfg)
     chunk = simulate.make_chunk(cfg, search, spf // k, checkpoint=checkpoint)
 

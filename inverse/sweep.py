@@ -122,12 +122,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
                           **{n: jnp.asarray(pad(np.asarray(v)), dtype) for n, v in values.items()}})
     search = neighbours.make(cfg, warn=False)
     n = st0.n
-    nb = search.allocate(st0.x)
-    cap = neighbours.rounded_capacity(neighbours.occupancy(nb, n), n,
-                                      cfg.neighbour_format == "dense", capacity_factor)
-    if cfg.neighbour_format == "dense":  # jax-md's rebuilt rows are at most N wide
-        cap = min(cap, n)
-    nbrs = neighbours.with_capacity(nb, cap, n)
+    nbrs = neighbours.allocate_with_room(search, st0.x, capacity_factor)
+    cap = nbrs.idx.shape[-1]
     init, _, _ = simulate.make_step(cfg)
     # members=True: one neighbour rebuild decision for all members per block (under a
     # plain vmap jax-md's cond turns into a select that rebuilds every block)

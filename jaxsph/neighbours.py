@@ -28,7 +28,8 @@ from ._jaxmd import partition
 from .kernels import get as get_kernel
 from .pairs import displacement_fn
 
-__all__ = ["NeighbourSearch", "cutoff", "make", "with_capacity", "uses_cell_list",
+__all__ = ["NeighbourSearch", "cutoff", "make", "with_capacity", "allocate_with_room",
+           "uses_cell_list",
            "CAPACITY_STEP"]
 
 #: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
@@ -153,6 +154,15 @@ def with_capacity(nbrs, capacity: int, n: int):
     pad = [(0, 0)] * (idx.ndim - 1) + [(0, capacity - cur)]
     idx = jnp.pad(idx, pad, constant_values=n)
     return nbrs.set(idx=idx, max_occupancy=capacity)
+
+
+def allocate_with_room(search, x, factor: float = 1.25):
+    """A list for positions ``x`` with ``factor`` x its occupancy as capacity (rounded up
+    per particle), so a run can grow into it before it overflows."""
+    n = x.shape[0]
+    nb = search.allocate(x)
+    cap = rounded_capacity(occupancy(nb, n), n, search.cfg.neighbour_format == "dense", factor)
+    return with_capacity(nb, cap, n)
 
 
 def occupancy(nbrs, n: int) -> int:
