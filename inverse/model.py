@@ -68,7 +68,6 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
     n_frames, spf, k, dt = frames_for(sc, t_end, n_frames)
     cfg = sc.cfg.replace(rebuild_every=k)
     search = neighbours.make(cfg, warn=False)
-    n = sc.state.n
     nbrs = neighbours.allocate_with_room(search, sc.state.x, capacity_factor)
     init, _, _ = simulate.make_step(cfg)
     chunk = simulate.make_chunk(cfg, search, spf // k, checkpoint=checkpoint)
