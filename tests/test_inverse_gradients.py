@@ -116,11 +116,10 @@ def test_initial_state_gradients_match_central_differences(problem):
         assert g == pytest.approx(float(fd), rel=REL), (problem["name"], fld, g, float(fd))
 
 
+@pytest.mark.parametrize("problem", ["sod"], indirect=True)  # shown on the shock tube
 def test_state_derivative_across_the_pi_switch_converges_as_eps_shrinks(problem):
     """With Pi_ij on, FD of an initial-position direction approaches the AD value as
     eps -> 0 (pairs straddling the switch get fewer), which is what a user sees."""
-    if problem["name"] != "sod":
-        pytest.skip("shown on the shock tube")
     f, prm, st, gs = problem["f"], problem["prm"], problem["st"], problem["gs"]
     fluid = problem["fluid"]
     d = jnp.asarray(np.random.default_rng(5).normal(size=st["x"].shape) * fluid[:, None])
