@@ -70,6 +70,12 @@ def row(case, n, metric, value, tol, ok, wall, note=""):
                 passed=ok, wall_s=wall, note=note)
 
 
+def _save_fig(plt, fig, out, name):
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, name), dpi=90)
+    plt.close(fig)
+
+
 def _plt():
     import matplotlib
     matplotlib.use("Agg")
@@ -106,9 +112,7 @@ def _shock(name, path, left, right, overrides, tol, out, label, extra_rows=None)
             axp.set_title(k)
         axs[0].legend()
         fig.suptitle(f"{name}: {label}, t = {t:.2f}")
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, f"{name}.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, f"{name}.png")
     return rows
 
 
@@ -167,9 +171,7 @@ def _channel(name, path, profile, quick, out, overrides=(), label=""):
         ax.set_ylabel("y [mm]")
         ax.legend(fontsize=7)
         ax.set_title(f"{name} {label}".strip())
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, f"{name}.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, f"{name}.png")
     return rows
 
 
@@ -224,9 +226,7 @@ def _tg(name, path, checks, t_end, out, every):
         ax.set_xlabel("t")
         ax.legend(fontsize=7)
         ax.set_title(name)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, f"{name}.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, f"{name}.png")
     return rows
 
 
@@ -346,9 +346,7 @@ def hydrostatic(quick, out):
         ax.set_xlabel("p [Pa]")
         ax.set_ylabel("y [m]")
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, "hydrostatic.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, "hydrostatic.png")
     return rows
 
 
@@ -391,9 +389,7 @@ def boundaries(quick, out):
         ax.bar([b[0] for b in bars], [100 * b[1] for b in bars])
         ax.set_ylabel("bottom pressure error [%]")
         ax.tick_params(axis="x", labelsize=7)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, "boundaries.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, "boundaries.png")
     return rows
 
 
@@ -425,9 +421,7 @@ def _dam(name, path, quick, out):
         ax.set_xlim(0, 3.2)
         ax.legend(fontsize=7)
         ax.set_title(name)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, f"{name}.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, f"{name}.png")
     return rows
 
 
@@ -477,9 +471,7 @@ def cavity(quick, out):
         ax.set_xlabel("u")
         ax.set_ylabel("y")
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(os.path.join(out, "cavity.png"), dpi=90)
-        plt.close(fig)
+        _save_fig(plt, fig, out, "cavity.png")
     return rows
 
 
