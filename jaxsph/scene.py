@@ -11,7 +11,8 @@ smoothing, h_factor, symmetrisation, grad_h, density, pressure_gradient, integra
 skin, rebuild_every, neighbour_format; ``[eos]`` type and constants; ``[effects]``
 gravity, artificial_viscosity, physical_viscosity, energy, shifting; ``[[block]]``
 particle blocks (fluid or wall: dummy or repulsive); ``[[ghost]]`` mirror walls;
-``[repulsion]`` the repulsive wall force's constants; ``[time]`` t_end, dt, cfl, output_every, allow_dt_above_limit; ``[output]`` file.
+``[repulsion]`` the repulsive wall force's constants; ``[time]`` t_end, dt, cfl,
+output_every, allow_dt_above_limit; ``[guards]`` density_range; ``[output]`` file.
 """
 from __future__ import annotations
 
@@ -66,7 +67,7 @@ SIDE_AXES = {1: {"left": (0, 0), "right": (0, 1)},
              3: {"left": (0, 0), "right": (0, 1), "front": (1, 0), "back": (1, 1),
                  "bottom": (2, 0), "top": (2, 1)}}
 SECTIONS = ("scene", "domain", "sph", "eos", "effects", "block", "ghost", "repulsion",
-            "time", "output", "resolved")  # [resolved]: written by jaxsph into output files, informative only
+            "time", "guards", "output", "resolved")  # [resolved]: written by jaxsph into output files, informative only
 
 
 class _Table:
@@ -187,6 +188,7 @@ class Scene:
             skin=c.skin / max(c.h_max, 1e-300), rebuild_every=c.rebuild_every,
             neighbour_format=c.neighbour_format, dx=c.dx)
         out.setdefault("eos", {}).update(c0=_short(self.params.c0))
+        out.setdefault("guards", {}).update(density_range=list(c.density_range))
         out.setdefault("time", {}).update(dt=self.dt, steps_per_frame=self.steps_per_frame,
                                           n_frames=self.n_frames)
         out["resolved"] = {"particles": self.n_particles, "h_max": c.h_max,
@@ -493,12 +495,44 @@ def _build(raw: dict, file: str) -> Scene:
                 f"kernel support plus skin ({2 * (kappa + skin_h) * h_max:.4g})",
                 file=file, key="domain.hi")
 
+    density_range = _density_range(raw, eos_name, prm["rho0"], blocks, file)
     raw_copy = copy.deepcopy(raw)
-    return _prepare(raw_copy, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref,
+    scene = _prepare(raw_copy, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref,
                     h_max, kernel, tuple(effects), density, pgrad, eos_name, smoothing,
                     symm, grad_h, energy_form, integrator, skin_h * h_max, rebuild, nformat,
                     layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
                     allow, output, ghosts, powers, shift_form)
+    scene.cfg = scene.cfg.replace(density_range=density_range)
+    return scene
+
+
+#: [guards] density_range default, in units of rho0, for the weakly compressible EOSs
+DENSITY_RANGE_WCSPH = (0.5, 2.0)
+
+
+def _density_range(raw, eos_name, rho0, blocks, file):
+    """``[guards] density_range = [min, max]`` (absolute; ``[]`` for none).  Default:
+    [0.5, 2] rho0 for 'tait' and 'linear' (at Mach 0.1 the density varies by ~1%; a
+    particle at half or twice rho0 means the run has failed), none for gas EOSs (a
+    strong shock compresses 6-fold, a rarefaction approaches vacuum)."""
+    g = _Table(raw.get("guards", {}), "guards", file)
+    default = ([f * rho0 for f in DENSITY_RANGE_WCSPH] if eos_name in ("tait", "linear")
+               else [])
+    rng = g.get("density_range", list, default)
+    g.finish()
+    if not rng:
+        return ()
+    if (len(rng) != 2 or not all(isinstance(r, (int, float)) and not isinstance(r, bool)
+                                 for r in rng) or not 0 <= rng[0] < rng[1]):
+        raise SceneError(f"expected [min, max] with 0 <= min < max, got {rng!r}", file=file,
+                         key="guards.density_range")
+    lo, hi = float(rng[0]), float(rng[1])
+    for i, b in enumerate(blocks):
+        if b.kind == 0 and b.rho.size and (b.rho.min() < lo or b.rho.max() > hi):
+            raise SceneError(f"the initial density ({b.rho.min():.5g} .. {b.rho.max():.5g}) "
+                             f"is outside guards.density_range [{lo:.5g}, {hi:.5g}]",
+                             file=file, key=f"block[{i}]")
+    return (lo, hi)
 
 
 def _effect_table(eff, k, file):

@@ -13,7 +13,11 @@
 Guard flags (a uint8 bit set carried through the scan; :data:`FLAGS`):
 neighbour overflow, non-finite values, skin exceeded within a block (a pair may have
 been missed), smoothing length beyond the cut-off's h_max, a fluid particle inside a
-wall (a crossing: the run stops; it is never clipped).
+wall (a crossing: the run stops; it is never clipped), a fluid density outside
+``cfg.density_range`` (a weakly compressible run whose density leaves [0.5, 2] rho0 is
+no longer weakly compressible), a negative internal energy, a fluid particle beyond
+the domain on a non-periodic axis by more than one cut-off (outside the cell list's
+box: its pairs would be missed).
 """
 from __future__ import annotations
 
@@ -37,13 +41,16 @@ from .state import Config, Params, State
 __all__ = ["CHECKPOINTS", "FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
            "Simulation", "describe_flags"]
 
-OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING = 1, 2, 4, 8, 16
-NEGATIVE_U = 64  # (32 left free)
+OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING, RHO_RANGE, NEGATIVE_U, LEFT_DOMAIN = (
+    1, 2, 4, 8, 16, 32, 64, 128)
 FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
          SKIN: "particle moved more than half the skin within a block",
          H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)",
          CROSSING: "fluid particle crossed a wall",
-         NEGATIVE_U: "negative internal energy"}
+         RHO_RANGE: "fluid density outside the scene's guards.density_range",
+         NEGATIVE_U: "negative internal energy",
+         LEFT_DOMAIN: "fluid particle left the domain (by more than one neighbour cut-off, "
+                      "where the cell list no longer sees its neighbours)"}
 
 
 #: reverse-mode memory schemes of :func:`make_chunk` / :func:`make_rollout`
@@ -76,7 +83,29 @@ def _state_flags(state: State, cfg: Config):
     if state.h is not None:
         over = jnp.any((state.kind == 0) & (state.h >= cfg.h_max * (1.0 - 1e-6)))
         flags = flags | jnp.where(over, H_RANGE, 0).astype(jnp.uint8)
+    if cfg.density_range:
+        out = jnp.any(_out_of_density_range(state.rho, state.kind, cfg))
+        flags = flags | jnp.where(out, RHO_RANGE, 0).astype(jnp.uint8)
+    if not all(cfg.periodic):
+        out = jnp.any(_outside_domain(state.x, state.kind, cfg))
+        flags = flags | jnp.where(out, LEFT_DOMAIN, 0).astype(jnp.uint8)
     return flags
+
+
+def _outside_domain(x, kind, cfg: Config):
+    """Fluid particles outside the cell list's box (the domain plus one cut-off on
+    each free axis), shape (N,)."""
+    lo = neighbours.cell_origin(cfg)
+    hi = lo + neighbours.cell_box(cfg)
+    free = ~np.asarray(cfg.periodic)
+    xp = x[:, free]
+    out = jnp.any((xp < lo[free]) | (xp > hi[free]), axis=-1)
+    return out & (kind == 0)
+
+
+def _out_of_density_range(rho, kind, cfg: Config):
+    lo, hi = cfg.density_range
+    return (kind == 0) & ((rho < lo) | (rho > hi))
 
 
 def _wrap_periodic(cfg: Config):
@@ -403,7 +432,8 @@ class Simulation:
                 self._compile()
                 continue
             if flags:
-                self._fail(carry.state, flags, int(first_bad), dt)
+                bad_state = carry.state if self.debug else self._replay(step, int(first_bad))
+                self._fail(bad_state, flags, int(first_bad), dt, fallback=carry.state)
             self.carry, self.nbrs = carry, nbrs
             step += self.spf
             frame += 1
@@ -476,7 +506,22 @@ class Simulation:
         self.stats.capacity = cap
         self._compile()
 
-    def _fail(self, state, flags, first_bad, dt):
+    def _replay(self, step, first_bad):
+        """The state right after step ``first_bad``, recomputed from the frame's start
+        (at ``step``) with the same blocks and lists, so the report shows the particles
+        at the failing step (a crossing particle may be back out by the chunk's end)."""
+        k = self.cfg.rebuild_every
+        b, r = divmod(max(first_bad - step, 1) - 1, k)
+        carry, nbrs = self.carry, self.nbrs
+        with neighbours.quiet():
+            if b:
+                chunk = jax.jit(make_chunk(self.cfg, self.search, b))
+                carry, nbrs, _, _ = chunk(carry, nbrs, self.params, step)
+            chunk = jax.jit(make_chunk(self.cfg.replace(rebuild_every=r + 1), self.search, 1))
+            carry, _, _, _ = chunk(carry, nbrs, self.params, step + b * k)
+        return carry.state
+
+    def _bad_particles(self, state, flags):
         bad = np.zeros(state.n, bool)
         for a in (state.x, state.v):
             bad |= ~np.all(np.isfinite(np.asarray(a)), axis=1)
@@ -486,14 +531,34 @@ class Simulation:
         if state.h is not None:
             bad |= (np.asarray(state.kind) == 0) & (
                 np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))
+        if flags & RHO_RANGE:
+            bad |= np.asarray(_out_of_density_range(np.asarray(state.rho),
+                                                    np.asarray(state.kind), self.cfg))
+        if flags & LEFT_DOMAIN:
+            bad |= np.asarray(_outside_domain(np.asarray(state.x), np.asarray(state.kind),
+                                              self.cfg))
         if flags & CROSSING:
             crossed = np.asarray(walls.crossing_mask(state.x, state.kind, self.cfg))
             self.stats.crossings = int(crossed.sum())
             bad |= crossed
+        return bad
+
+    def _fail(self, state, flags, first_bad, dt, fallback=None):
+        here = int(_state_flags(state, self.cfg))  # what is wrong at the failing step
+        flags = here or flags
+        bad = self._bad_particles(state, flags)
+        if not bad.any() and fallback is not None:
+            state, bad = fallback, self._bad_particles(fallback, flags)
         idx = np.flatnonzero(bad)[:10]
         pos = np.asarray(state.x)[idx]
         t = self.t0 + (first_bad - self.step0) * dt
-        plist = "; ".join(f"#{i} at {np.array2string(p, precision=4)}" for i, p in zip(idx, pos))
+        extra = [""] * len(idx)
+        if flags & RHO_RANGE:
+            lo, hi = self.cfg.density_range
+            extra = [f" (rho = {r:.5g}, range [{lo:.5g}, {hi:.5g}])"
+                     for r in np.asarray(state.rho)[idx]]
+        plist = "; ".join(f"#{i} at {np.array2string(p, precision=4)}{e}"
+                          for i, p, e in zip(idx, pos, extra))
         raise SimulationError(
             f"run stopped at step {first_bad} (t = {t:.6g}): {describe_flags(flags)}; "
             f"{int(bad.sum())} particle(s): {plist}. The last good frame is in the output.",

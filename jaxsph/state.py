@@ -147,6 +147,8 @@ class Config:
       no_go: axis-aligned boxes ((lo...), (hi...)) no fluid particle may enter (walls).
       repulsion_powers: (p1, p2) of the repulsive wall force.
       shifting: the particle-shifting form, 'lind' or 'sun' (:mod:`jaxsph.shifting`).
+      density_range: (rho_min, rho_max) a fluid particle's density must stay within
+        (a guard flag, see :mod:`jaxsph.simulate`); () for no bound beyond rho > 0.
     """
 
     dim: int
@@ -177,6 +179,7 @@ class Config:
     no_go: tuple = ()
     repulsion_powers: tuple = (12, 4)
     shifting: str = "lind"
+    density_range: tuple = ()
 
     @property
     def box(self) -> tuple:

@@ -29,3 +29,16 @@ def cfg_for(dim=2, lo=-1.0, hi=2.0, h=0.4, **kw):
 def neighbour_idx(state, cfg):
     search = neighbours.make(cfg, warn=False)
     return search.allocate(state.x).idx
+
+
+def run_case(path, overrides=(), **kw):
+    """Load a scene, run it with the guards on, return (scene, simulation, frames);
+    frames are (t, state, aux) after each output interval, the initial state first."""
+    from jaxsph.scene import load
+    from jaxsph.simulate import Simulation
+    sc = load(path, overrides)
+    frames = []
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None, **kw)
+    sim.run(writer=lambda s, aux, t, step: frames.append((t, s, aux)))
+    return sc, sim, frames

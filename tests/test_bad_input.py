@@ -170,6 +170,11 @@ ROWS = [
     ("toml-syntax", [], ('name = "tiny"', "name = "),
      "{scene}: not valid TOML: Invalid value (at line 2, column 8)"),
     # --set and argument syntax
+    ("density-range-shape", S("guards.density_range=[0.5]"), None,
+     "{scene}: guards.density_range: expected [min, max] with 0 <= min < max, got [0.5]"),
+    ("density-range-start", S("guards.density_range=[0.5, 0.9]"), None,
+     "{scene}: block[0]: the initial density (1 .. 1) is outside guards.density_range "
+     "[0.5, 0.9]"),
     ("set-no-equals", S("scene"), None, "--set expects section.key=value, got 'scene'"),
     ("set-empty-key", S("=1"), None, "--set expects section.key=value, got '=1'"),
     ("set-into-value", S("scene.name.x=1"), None,

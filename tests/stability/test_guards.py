@@ -1,0 +1,87 @@
+"""Run-time guards that stop a run with the step, time, quantity and particles: the
+density range and a particle leaving the domain (:mod:`jaxsph.simulate`)."""
+import math
+import os
+
+import numpy as np
+import pytest
+
+from jaxsph.neighbours import cutoff
+from jaxsph.scene import loads
+from jaxsph.simulate import Simulation, SimulationError
+
+from helpers import run_case
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+DAM = os.path.join(ROOT, "cases", "dam_break_2d.toml")
+
+#: a 10 x 10 patch of still water in a free 2D domain, falling under gravity
+FALLING = """
+[scene]
+name = "falling"
+dim = 2
+dtype = "float64"
+[domain]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+[sph]
+density = "continuity"
+integrator = "leapfrog"
+[eos]
+type = "tait"
+rho0 = 1000.0
+c0 = 20.0
+[effects]
+gravity = [0.0, -9.81]
+[[block]]
+name = "blob"
+lo = [0.45, 0.45]
+hi = [0.55, 0.55]
+dx = 0.01
+density = 1000.0
+[time]
+t_end = 0.5
+output_every = 0.05
+"""
+
+
+def test_density_range_stops_the_run():
+    """The dam break at a/10 with guards.density_range = [990, 1010]: the collapse
+    starts within (1000.2 .. 1009.5) and the impact compresses past 1010; the run stops
+    at the first step out of range, naming particles and their densities."""
+    with pytest.raises(SimulationError) as e:
+        run_case(DAM, ["block.0.dx=0.005715", "block.1.dx=0.005715",
+                       "guards.density_range=[990.0, 1010.0]"])
+    err = e.value
+    assert err.quantity == "fluid density outside the scene's guards.density_range"
+    assert len(err.particles) >= 1 and err.step > 0 and err.time > 0
+    msg = str(err)
+    assert f"#{err.particles[0]} at [" in msg and "range [990, 1010])" in msg
+    rho = float(msg.split("(rho = ")[1].split(",")[0])
+    assert rho < 990.0 or rho > 1010.0
+
+
+def test_default_density_range_for_tait():
+    sc = loads(FALLING)
+    assert sc.cfg.density_range == (500.0, 2000.0)
+    sc = loads(FALLING, overrides=["guards.density_range=[]"])
+    assert sc.cfg.density_range == ()
+
+
+def test_particle_leaving_the_domain_stops_the_run():
+    """A free-falling patch (no walls) leaves through the bottom: the guard fires when
+    its lowest particle passes lo - r_cut (beyond the cell list's box).  Free fall from
+    y0 = 0.455 gives t = sqrt(2 (y0 + r_cut) / g); the uniform patch feels no pressure
+    gradient (rho = rho0 everywhere), so the time is exact up to dt."""
+    sc = loads(FALLING)
+    rc = cutoff(sc.cfg)
+    t_exit = math.sqrt(2 * (0.455 + rc) / 9.81)
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    with pytest.raises(SimulationError) as e:
+        sim.run()
+    err = e.value
+    assert err.quantity.startswith("fluid particle left the domain")
+    assert err.time == pytest.approx(t_exit, abs=2 * sc.dt)
+    assert len(err.particles) == 10  # the bottom row, all at once
+    assert "#0 at [" in str(err)
