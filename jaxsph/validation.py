@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["riemann_l1", "surge_front", "front_vs_reference", "shepard", "read_reference",
+__all__ = ["nearest_neighbour_spacing", "clumping", "riemann_l1", "surge_front", "front_vs_reference", "shepard", "read_reference",
            "ReferenceError"]
 
 
@@ -108,3 +108,29 @@ def shepard(points, x, f, volume, h, kernel, dim, chunk: int = 4096):
             out[a:a + chunk] = np.tensordot(w, f, axes=(1, 0)) / (den if f.ndim == 1
                                                                    else den[:, None])
     return out
+
+
+def nearest_neighbour_spacing(x, box=None, chunk: int = 2048) -> np.ndarray:
+    """Distance from each particle to its nearest neighbour, shape (N,).  ``box``: the
+    period per axis (None or inf for free axes), minimum-image convention."""
+    x = np.asarray(x, np.float64)
+    per = None if box is None else np.asarray(box, np.float64)
+    out = np.empty(len(x))
+    for s in range(0, len(x), chunk):
+        d = x[s:s + chunk, None, :] - x[None, :, :]
+        if per is not None:
+            p = np.where(np.isfinite(per), per, 0.0)
+            d = np.where(p > 0, d - p * np.round(d / np.where(p > 0, p, 1.0)), d)
+        r2 = np.sum(d * d, axis=-1)
+        r2[np.arange(r2.shape[0]), np.arange(s, s + r2.shape[0])] = np.inf
+        out[s:s + chunk] = np.sqrt(r2.min(axis=1))
+    return out
+
+
+def clumping(x, dx, box=None, threshold: float = 0.5) -> dict:
+    """Pairing / clumping measure of a particle set with initial spacing ``dx``:
+    ``min`` the smallest nearest-neighbour distance over dx, ``fraction`` the share of
+    particles whose nearest neighbour is closer than ``threshold`` dx (0 on a lattice;
+    the tensile instability pairs particles up, Swegle et al. 1995)."""
+    nn = nearest_neighbour_spacing(x, box) / dx
+    return {"min": float(nn.min()), "fraction": float(np.mean(nn < threshold))}
