@@ -58,7 +58,7 @@ def test_taylor_green_to_t5_quick():
 
 @pytest.mark.slow
 def test_taylor_green_to_t5():
-    """50 x 50 to t = 5 (9,900 steps, 150 s).  Measured: u_max / exact 1.021 at t = 2,
+    """50 x 50 to t = 5 (7,860 steps, 40 to 50 s).  Measured: u_max / exact 1.021 at t = 2,
     1.054 at t = 5 (KE 9.5% high: the decay rate is 1.9% low), closest pair 0.82 dx,
     |sum m v| / M < 5e-8.  Tolerance 10% on u_max (the validation's t = 2 bound)."""
     rows = _run(SHIFTED, ["time.t_end=5.0", "time.output_every=0.25"])
