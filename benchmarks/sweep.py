@@ -1,7 +1,7 @@
 """A 32-member vmapped sweep against 32 sequential runs of the same case (CPU target:
 >= 3x faster).
 
-    python benchmarks/sweep.py [--quick] [--members 32] [--dx 0.1 0.05] [--t-end 0.05]
+    python benchmarks/sweep.py [--quick] [--members 32] [--dx 0.1 0.05] [--t-end 0.05] [--processes]
 
 Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  Both sides compile once (the
 sequential side reuses one compiled chunk: mu is traced); times exclude compilation.
@@ -51,12 +51,34 @@ def measure(dx, members, t_end):
     return sc.n_particles, sc.n_frames * sc.steps_per_frame, r.run_s, t_seq, one.run_s, err
 
 
+def processes(dx, members, t_end, tmp):
+    """Whole-process wall times, compile and start-up included: ``jaxsph sweep`` once
+    against ``jaxsph run`` once per member (what a user without the sweep would do)."""
+    import subprocess
+    common = ["--set", f"block.0.dx={dx}", "--set", f"time.output_every={t_end}",
+              "--t-end", str(t_end), "--quiet", "--overwrite"]
+    mus = np.linspace(0.005, 0.05, members)
+    t = time.perf_counter()
+    subprocess.run(["jaxsph", "sweep", "cases/taylor_green_2d.toml", "--param",
+                    f"mu=0.005:0.05:{members}", "--out", os.path.join(tmp, "s.h5"), *common],
+                   check=True, capture_output=True)
+    t_sweep = time.perf_counter() - t
+    t = time.perf_counter()
+    for mu in mus:
+        subprocess.run(["jaxsph", "run", "cases/taylor_green_2d.toml", "--set",
+                        f"effects.physical_viscosity.mu={mu}", "--out",
+                        os.path.join(tmp, "r.h5"), *common], check=True, capture_output=True)
+    return t_sweep, time.perf_counter() - t
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--members", type=int, default=32)
     ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 0.05])
     ap.add_argument("--t-end", type=float, default=0.05)
+    ap.add_argument("--processes", action="store_true",
+                    help="also time whole CLI processes: one sweep against one run per member")
     a = ap.parse_args()
     if a.quick:
         a.members, a.t_end, a.dx = 8, 0.02, [0.1]
@@ -70,6 +92,17 @@ def main():
         print(f"| {n} | {steps} | {t_vm:.3f} | {t_seq:.3f} | {t_one:.4f} | "
               f"{t_seq / t_vm:.2f}x | {err:.1e} |")
     print("Times exclude compilation; the sequential runs reuse one compiled chunk.")
+    if a.processes:
+        import tempfile
+        print()
+        print("| N | `jaxsph sweep` (one process) s | `jaxsph run` x members s | speed-up |")
+        print("|---|---|---|---|")
+        with tempfile.TemporaryDirectory() as tmp:
+            for dx in a.dx:
+                n = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}"]).n_particles
+                t_sweep, t_runs = processes(dx, a.members, a.t_end, tmp)
+                print(f"| {n} | {t_sweep:.1f} | {t_runs:.1f} | {t_runs / t_sweep:.2f}x |")
+        print("Whole processes: start-up, compilation and output included.")
 
 
 if __name__ == "__main__":
