@@ -164,7 +164,7 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
     disp = displacement_fn(cfg)
     half_skin2 = (0.5 * cfg.skin) ** 2
     if checkpoint in ("step", "nested"):
-        step = jax.checkpoint(step)
+        step = jax.checkpoint(step, prevent_cse=False)
     wrap = _wrap_periodic(cfg)
 
     def steps(carry, nbrs, params, flags, first_bad, n):
@@ -225,7 +225,8 @@ def _nested_scan(body, init, n: int):
     """``lax.scan(body, init, length=n)`` as an outer scan over n // g remat'ed groups of
     g = round(sqrt(n)) steps, then the n % g remaining ones."""
     g = max(1, int(round(math.sqrt(n))))
-    group = jax.checkpoint(lambda c, _: (lax.scan(body, c, None, length=g)[0], None))
+    group = jax.checkpoint(lambda c, _: (lax.scan(body, c, None, length=g)[0], None),
+                           prevent_cse=False)
     c, _ = lax.scan(group, init, None, length=n // g)
     if n % g:
         c, _ = lax.scan(body, c, None, length=n % g)
