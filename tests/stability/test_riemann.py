@@ -212,7 +212,11 @@ def test_variable_h_strong_compression_each_symmetrisation(symm):
     (rho*, p*) and min u >= 0.33.  L1(rho) rarefaction / collision side: mean 0.0057 /
     0.067, harmonic 0.0065 / 0.066, kernel_average 0.0073 / 0.074, max 0.0106 / 0.070,
     min 0.0120 / 0.076.  The non-smooth max and min miss the rarefaction bound of 0.01
-    (strict xfail: the test fails if they come to meet it)."""
+    (strict xfail: the test fails if they come to meet it).  What keeps it stable: the
+    room for h to grow (h_max 40 h0; with the default 1.5 h0 the rarefied particles reach
+    the cap within a few steps and the h-range guard stops the run, see
+    test_double_rarefaction_and_collision) and variable h itself (the 4.26-fold
+    compression leaves constant-h particles with 4x the neighbours)."""
     sc, frames = _run(RARE, [f'sph.symmetrisation="{symm}"', "block.0.dx=0.005",
                              "block.1.dx=0.005", "sph.h_max_factor=40.0"], check_dt=True)
     _closed_and_positive(frames, 1e-4)
