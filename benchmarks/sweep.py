@@ -22,15 +22,18 @@ from inverse import sweep  # noqa: E402
 from jaxsph import scene  # noqa: E402
 
 
-def measure(dx, members, t_end):
-    """(N, steps, vmapped s, sequential s, one member s, max rel. KE difference)."""
+def measure(dx, members, t_end, repeat=3):
+    """(N, steps, vmapped s, sequential s, one member s, max rel. KE difference); each
+    time is the fastest of ``repeat`` runs."""
     sc = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}",
                                                    f"time.output_every={t_end}"],
                     t_end=t_end)
     mus = np.linspace(0.005, 0.05, members)
     sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # warm caches (imports)
-    r = sweep.run_sweep(sc, {"mu": mus}, keep_frames=False)
-    one = sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # compiled once
+    r = min((sweep.run_sweep(sc, {"mu": mus}, keep_frames=False) for _ in range(repeat)),
+            key=lambda x: x.run_s)
+    one = min((sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)
+               for _ in range(repeat)), key=lambda x: x.run_s)
     # sequential: one Simulation (compiled once; mu is traced), run per member, each
     # from its own initial carry (the leapfrog's first rates depend on mu)
     from jaxsph.simulate import Simulation
@@ -38,17 +41,60 @@ def measure(dx, members, t_end):
                      steps_per_frame=sc.steps_per_frame, log=lambda m: None)
     init = jax.jit(sim._init_fn)
     nbrs0 = sim.nbrs
-    seq = []
-    t = time.perf_counter()
-    for mu in mus:
-        sim.params = dataclasses.replace(sc.params, mu=jnp.asarray(mu, sc.params.mu.dtype))
-        sim.carry, sim.nbrs, sim.step0 = init(sc.state, sim.params, nbrs0.idx), nbrs0, 0
-        s = sim.run()
-        seq.append(0.5 * float(np.sum(np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1))))
-    t_seq = time.perf_counter() - t
+    t_seq = np.inf
+    for _ in range(repeat):
+        seq = []
+        t = time.perf_counter()
+        for mu in mus:
+            sim.params = dataclasses.replace(sc.params, mu=jnp.asarray(mu, sc.params.mu.dtype))
+            sim.carry, sim.nbrs, sim.step0 = init(sc.state, sim.params, nbrs0.idx), nbrs0, 0
+            s = sim.run()
+            seq.append(0.5 * float(np.sum(np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1))))
+        t_seq = min(t_seq, time.perf_counter() - t)
     seq = np.array(seq)
     err = float(np.max(np.abs(seq - r.summary) / np.abs(seq)))
     return sc.n_particles, sc.n_frames * sc.steps_per_frame, r.run_s, t_seq, one.run_s, err
+
+
+def rhs_ceiling(dx, members, repeat=5):
+    """One right-hand side (ms): one member; ``members`` members vmapped; the same
+    members as one flat system of members * N particles (neighbour indices offset by
+    member * N), the most any batching of the pair pass could give."""
+    from jaxsph import neighbours
+    from jaxsph.rhs import make_rhs
+    sc = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}"])
+    cfg, n = sc.cfg, sc.n_particles
+    search = neighbours.make(cfg, warn=False)
+    nb = neighbours.allocate_with_room(search, sc.state.x, 1.5)
+    rhs = make_rhs(cfg)
+    dv = lambda s, p, i: rhs(s, p, i)[0].dv  # noqa: E731
+    bcast = lambda t: jax.tree_util.tree_map(  # noqa: E731
+        lambda a: jnp.broadcast_to(a, (members,) + a.shape), t)
+    idx = nb.idx
+    if cfg.neighbour_format == "dense":  # (N, K) rows of j
+        off = (jnp.arange(members) * n)[:, None, None]
+        idx_f = jnp.where(idx[None] < n, idx[None] + off, members * n).reshape(members * n, -1)
+    else:  # (2, M) pairs (i, j)
+        off = (jnp.arange(members) * n)[:, None]
+        idx_f = jnp.stack([jnp.where(q[None] < n, q[None] + off, members * n).reshape(-1)
+                           for q in idx])
+    flat = jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * members), sc.state)
+
+    def best(f, *args, n_call=20):
+        jax.block_until_ready(f(*args))
+        ts = []
+        for _ in range(repeat):
+            t = time.perf_counter()
+            for _ in range(n_call):
+                r = f(*args)
+            jax.block_until_ready(r)
+            ts.append((time.perf_counter() - t) / n_call)
+        return 1e3 * min(ts)
+
+    t1 = best(jax.jit(dv), sc.state, sc.params, idx, n_call=100)
+    tv = best(jax.jit(jax.vmap(dv)), bcast(sc.state), bcast(sc.params), bcast(idx))
+    tf = best(jax.jit(dv), flat, sc.params, idx_f)
+    return n, t1, tv, tf
 
 
 def processes(dx, members, t_end, tmp):
@@ -77,6 +123,7 @@ def main():
     ap.add_argument("--members", type=int, default=32)
     ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 0.05])
     ap.add_argument("--t-end", type=float, default=0.05)
+    ap.add_argument("--repeat", type=int, default=3, help="fastest of this many runs")
     ap.add_argument("--processes", action="store_true",
                     help="also time whole CLI processes: one sweep against one run per member")
     a = ap.parse_args()
@@ -88,10 +135,20 @@ def main():
           "max rel. KE difference |")
     print("|---|---|---|---|---|---|---|")
     for dx in a.dx:
-        n, steps, t_vm, t_seq, t_one, err = measure(dx, a.members, a.t_end)
+        n, steps, t_vm, t_seq, t_one, err = measure(dx, a.members, a.t_end, a.repeat)
         print(f"| {n} | {steps} | {t_vm:.3f} | {t_seq:.3f} | {t_one:.4f} | "
               f"{t_seq / t_vm:.2f}x | {err:.1e} |")
-    print("Times exclude compilation; the sequential runs reuse one compiled chunk.")
+    print(f"Times exclude compilation (fastest of {a.repeat}); the sequential runs reuse "
+          "one compiled chunk.")
+    print()
+    print(f"One right-hand side, ms (fastest of 5): what batching the pair pass can give")
+    print(f"| N | one member | {a.members} vmapped | {a.members} as one flat system | "
+          "sequential / vmapped | sequential / flat |")
+    print("|---|---|---|---|---|---|")
+    for dx in a.dx:
+        n, t1, tv, tf = rhs_ceiling(dx, a.members)
+        print(f"| {n} | {t1:.3f} | {tv:.2f} | {tf:.2f} | {a.members * t1 / tv:.2f}x | "
+              f"{a.members * t1 / tf:.2f}x |")
     if a.processes:
         import tempfile
         print()

@@ -18,12 +18,86 @@ of j to i', as in the literature.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 
-__all__ = ["Pairs", "displacement_fn", "minimum_image"]
+__all__ = ["Pairs", "displacement_fn", "minimum_image", "take", "segment_sum"]
+
+
+# -- gathers and scatters that stay flat under vmap ----------------------------------
+# Under ``jax.vmap`` (a sweep's member axis) ``a[j]`` with both ``a`` and ``j`` batched
+# lowers to a gather with a batch dimension, which XLA's CPU backend runs about 2x
+# slower than the same work as one flat system.  These two carry a vmap rule that
+# offsets the indices by member * n and does one flat gather / segment sum; jvp (hence
+# grad) rules are the plain linear maps.  Outside vmap they are exactly a[j] and
+# jax.ops.segment_sum.
+
+def _offsets(size, n, like):
+    return (jnp.arange(size, dtype=like.dtype) * n).reshape((size,) + (1,) * (like.ndim - 1))
+
+
+@jax.custom_jvp
+@custom_vmap
+def take(a, j):
+    """a[j] (rows of a at the indices j)."""
+    return a[j]
+
+
+@take.def_vmap
+def _take_vmap(size, batched, a, j):
+    ba, bj = batched
+    if not ba:
+        return a[j], bj
+    if not bj:
+        return a[:, j], True
+    n = a.shape[1]
+    flat = a.reshape((size * n,) + a.shape[2:])
+    # clamped within the member, as a[j] clamps out-of-range (padding) indices
+    return flat[jnp.clip(j, 0, n - 1) + _offsets(size, n, j)], True
+
+
+@take.defjvp
+def _take_jvp(primals, tangents):
+    a, j = primals
+    return take(a, j), tangents[0][j]
+
+
+@lru_cache(maxsize=None)
+def _segment_sum_fn(n: int):
+    @jax.custom_jvp
+    @custom_vmap
+    def seg(q, i):
+        return jax.ops.segment_sum(q, i, num_segments=n)
+
+    @seg.def_vmap
+    def _vmap(size, batched, q, i):
+        bq, bi = batched
+        if not bi:  # one list for all members: segment sums along axis 1
+            q = q if bq else jnp.broadcast_to(q, (size,) + q.shape)
+            return jax.vmap(lambda x: jax.ops.segment_sum(x, i, num_segments=n))(q), True
+        q = q if bq else jnp.broadcast_to(q, (size,) + q.shape)
+        # ids offset by member * n; padding ids (>= n) go past the last segment and drop
+        flat = jax.ops.segment_sum(q.reshape((-1,) + q.shape[2:]),
+                                   jnp.where(i < n, i + _offsets(size, n, i),
+                                             size * n).reshape(-1),
+                                   num_segments=size * n)
+        return flat.reshape((size, n) + q.shape[2:]), True
+
+    @seg.defjvp
+    def _jvp(primals, tangents):
+        q, i = primals
+        return seg(q, i), jax.ops.segment_sum(tangents[0], i, num_segments=n)
+
+    return seg
+
+
+def segment_sum(q, i, n: int):
+    """out[s] = sum of q_k over the k with i_k = s, for s < n (padding ids >= n drop)."""
+    return _segment_sum_fn(int(n))(q, i)
 
 
 def minimum_image(d, length, periodic: bool):
@@ -75,12 +149,12 @@ class Pairs:
         if cfg.layout == "soa":
             comps = [(x[:, k], xj[:, k]) for k in range(cfg.dim)]
             if dense:
-                dx = [c[:, None] - cj[j] for c, cj in comps]
+                dx = [c[:, None] - take(cj, j) for c, cj in comps]
             else:
-                dx = [c[i] - cj[j] for c, cj in comps]
+                dx = [take(c, i) - take(cj, j) for c, cj in comps]
         else:  # rows of (N, d)
-            xi = x[:, None, :] if dense else x[i]
-            d = xi - xj[j]
+            xi = x[:, None, :] if dense else take(x, i)
+            d = xi - take(xj, j)
             dx = [d[..., k] for k in range(cfg.dim)]
         dx = tuple(minimum_image(d, cfg.box[k], cfg.periodic[k]) for k, d in enumerate(dx))
         r2 = sum(d * d for d in dx)
@@ -102,18 +176,18 @@ class Pairs:
 
     def at_i(self, a):
         """Per-particle array gathered at the receiver i of every pair."""
-        return a[:, None] if self.dense else a[self.i]
+        return a[:, None] if self.dense else take(a, self.i)
 
     def at_j(self, a):
         """Per-particle array gathered at the sender j of every pair."""
-        return a[self.j]
+        return take(a, self.j)
 
     def sum(self, q):
         """sum_j q_ij onto every i (padding pairs contribute nothing)."""
         q = jnp.where(self.mask, q, 0.0)
         if self.dense:
             return jnp.sum(q, axis=1)
-        return jax.ops.segment_sum(q, self.i, num_segments=self.n)
+        return segment_sum(q, self.i, self.n)
 
     def dot(self, a_comps_i, a_comps_j):
         """(a_i - a_j) . x_ij for per-component per-particle arrays a."""
