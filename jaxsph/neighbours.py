@@ -66,7 +66,7 @@ class NeighbourSearch:
     fns: object
     origin: np.ndarray
     cfg: object
-    rebuild_fns: object = None  # the same list with dr_threshold = 0 (always rebuilds)
+    rebuild_fns: object = None  # the same cut-off with dr_threshold = 0 (always rebuilds)
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
@@ -124,8 +124,9 @@ def make(cfg, *, warn: bool = True, capacity_multiplier: float = 1.25) -> Neighb
                f"some axis")
         warnings.warn(f"{why}, so the neighbour list is built from all pairs "
                       f"(time and memory ~ N^2 per rebuild)", RuntimeWarning, stacklevel=2)
+    # jax-md lists pairs within r_cutoff + dr_threshold: kappa h_max + skin for both
     make_fns = lambda thr: partition.neighbor_list(  # noqa: E731
-        disp, jnp.asarray(box), get_kernel(cfg.kernel).kappa * cfg.h_max + 0.5 * cfg.skin,
+        disp, jnp.asarray(box), get_kernel(cfg.kernel).kappa * cfg.h_max + cfg.skin - thr,
         dr_threshold=thr, capacity_multiplier=capacity_multiplier,
         disable_cell_list=all_pairs, format=_fmt(cfg))
     return NeighbourSearch(make_fns(0.5 * cfg.skin), cell_origin(cfg), cfg, make_fns(0.0))

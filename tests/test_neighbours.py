@@ -54,6 +54,28 @@ def test_matches_brute_force(dim, periodic, fmt):
     assert _brute(x2, cfg) <= _listed(nb2, n, fmt)
 
 
+@pytest.mark.parametrize("fmt", ["sparse", "dense"])
+def test_forced_rebuild_lists_the_same_pairs_as_an_update(fmt):
+    """``rebuild`` (a sweep's rebuild of all members) and ``update`` (a run's) must list
+    the same pairs, all within kappa h_max + skin: the skin/2 guard within a block relies
+    on that margin."""
+    rng = np.random.default_rng(7)
+    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True),
+                  neighbour_format=fmt, skin=0.03)
+    x = rng.uniform(0, 1, (300, 2))
+    search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(jnp.asarray(x))
+    x2 = np.mod(x + rng.uniform(-1, 1, x.shape) * 0.02, 1.0)  # > skin/4: update rebuilds
+    assert bool(search.needs_update(jnp.asarray(x2), nbrs))
+    upd = _listed(search.update(jnp.asarray(x2), nbrs), 300, fmt)
+    reb = _listed(search.rebuild(jnp.asarray(x2), nbrs), 300, fmt)
+    assert upd == reb
+    rc = neighbours.cutoff(cfg)  # every pair closer than kappa h_max + skin is listed
+    within = {(i, j) for i in range(300) for j in range(300) if i != j and np.linalg.norm(
+        (x2[i] - x2[j]) - np.round(x2[i] - x2[j])) < rc}
+    assert within == reb
+
+
 def test_overflow_is_flagged_and_capacity_grows():
     rng = np.random.default_rng(3)
     cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True), skin=0.01)
