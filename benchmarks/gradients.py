@@ -1,6 +1,7 @@
 """Time and peak memory of jax.grad through a rollout against the forward run.
 
     python benchmarks/gradients.py [--quick] [--n 10000] [--steps 100 1000 4000]
+    python benchmarks/gradients.py --breakdown [--n 10000] [--steps 99]
 
 Case: the 2D Taylor-Green vortex (float32) at N particles (dx = 1/sqrt(N)); loss: the
 final kinetic energy; gradient with respect to all Params.  Peak memory is XLA's
@@ -18,6 +19,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from jax import lax  # noqa: E402
 
 from jaxsph import neighbours, scene, simulate  # noqa: E402
 
@@ -47,6 +49,8 @@ def main():
     ap.add_argument("--max-gib", type=float, default=8.0)
     ap.add_argument("--memory-only", action="store_true",
                     help="compile and report memory, run nothing (times print as nan)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="instead: where the gradient's time goes (rebuilds, forward, backward)")
     a = ap.parse_args()
     if a.quick:
         a.n, a.steps = 2500, [30, 300]
@@ -56,6 +60,8 @@ def main():
     search = neighbours.make(cfg, warn=False)
     nbrs = search.allocate(st.x)
     k = cfg.rebuild_every
+    if a.breakdown:
+        return breakdown(cfg, st, prm, search, nbrs, a)
     print(f"Taylor-Green 2D, N = {st.n}, {cfg.dtype}, rebuild_every {k}, "
           f"{jax.devices()[0].platform}")
     print("| T | scheme | forward s | grad s | grad/fwd | fwd GiB | grad GiB |")
@@ -86,6 +92,47 @@ def main():
                 t_g = _time(gc, (prm,), a.repeat) if run else float("nan")
             print(f"| {T} | {cp} | {t_f:.3f} | {t_g:.3f} | {t_g / t_f:.2f} | {m_f:.3f} | "
                   f"{m_g:.3f} |", flush=True)
+
+
+def breakdown(cfg, st, prm, search, nbrs, a):
+    """Time per step (ms): the forward run (neighbour updates as a run does them), the
+    same steps with the initial list kept (no rebuilds: the cost of the physics alone),
+    and the gradients with 'step' and 'nested'.  Their differences give the rebuilds'
+    share of the forward, the backward pass per step (grad 'step' - forward: one step
+    recomputation + its vjp) and what 'nested' adds (its group recomputation)."""
+    init, step, _ = simulate.make_step(cfg)
+
+    def ke(c):
+        return 0.5 * jnp.sum(c.state.m * jnp.sum(c.state.v ** 2, 1))
+
+    print(f"Where the time goes, Taylor-Green 2D, N = {st.n}, {cfg.dtype}, "
+          f"rebuild_every {cfg.rebuild_every}, ms per step (median of {a.repeat})")
+    print("| T | forward | fixed list | rebuilds | grad step | grad nested | backward "
+          "(step - fwd) | backward / fixed | nested - step |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for T in a.steps:
+        T = max(cfg.rebuild_every, T // cfg.rebuild_every * cfg.rebuild_every)
+        rolls = {cp: simulate.make_rollout(cfg, search, T, checkpoint=cp)
+                 for cp in ("none", "step", "nested")}
+
+        def fixed(p):
+            c = init(st, p, nbrs.idx)
+            return ke(lax.scan(lambda c, _: (step(c, nbrs.idx, p), None), c, None,
+                               length=T)[0])
+
+        with neighbours.quiet():
+            t = {"fwd": _time(jax.jit(lambda p: ke(rolls["none"](st, p, nbrs)[0])), (prm,),
+                              a.repeat),
+                 "fixed": _time(jax.jit(fixed), (prm,), a.repeat)}
+            for cp in ("step", "nested"):
+                g = jax.jit(jax.grad(lambda p, r=rolls[cp]: ke(r(st, p, nbrs)[0])))
+                t[cp] = _time(g, (prm,), a.repeat)
+        ms = {key: 1e3 * v / T for key, v in t.items()}
+        back = ms["step"] - ms["fwd"]
+        print(f"| {T} | {ms['fwd']:.2f} | {ms['fixed']:.2f} | "
+              f"{1 - ms['fixed'] / ms['fwd']:.0%} | {ms['step']:.2f} | {ms['nested']:.2f} | "
+              f"{back:.2f} | {back / ms['fixed']:.2f} | {ms['nested'] - ms['step']:.2f} |",
+              flush=True)
 
 
 if __name__ == "__main__":

@@ -1,10 +1,15 @@
 """A 32-member vmapped sweep against 32 sequential runs of the same case (CPU target:
 >= 3x faster).
 
-    python benchmarks/sweep.py [--quick] [--members 32] [--dx 0.1 0.05] [--t-end 0.05] [--processes]
+    python benchmarks/sweep.py [--quick] [--members 32] [--dx 0.1 0.05] [--t-end 0.05]
+                               [--repeat 3] [--loop] [--processes]
 
-Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  Both sides compile once (the
-sequential side reuses one compiled chunk: mu is traced); times exclude compilation.
+Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  Main table: both sides compile
+once (the sequential side reuses one compiled chunk: mu is traced); times exclude
+compilation.  Second table: one right-hand side, one member / vmapped / the members as
+one flat system (the most batching the pair pass can give on this machine).  --loop:
+compile included, one process, a new ``Simulation`` per member (a Python loop over the
+public API).  --processes: one ``jaxsph sweep`` against one ``jaxsph run`` per member.
 """
 import argparse
 import dataclasses
@@ -97,6 +102,28 @@ def rhs_ceiling(dx, members, repeat=5):
     return n, t1, tv, tf
 
 
+def api_loop(dx, members, t_end):
+    """Whole in-process times, compilation included: one ``run_sweep`` against one
+    ``Simulation`` per member, as a Python loop over jaxsph's public API runs them
+    (notebook 04's loop); each Simulation compiles its own chunk."""
+    from jaxsph.simulate import Simulation
+    sets = [f"block.0.dx={dx}", f"time.output_every={t_end}"]
+    mus = np.linspace(0.005, 0.05, members)
+    sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)
+    sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # imports and caches warm
+    t = time.perf_counter()
+    sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)
+    sweep.run_sweep(sc, {"mu": mus}, keep_frames=False)
+    t_sweep = time.perf_counter() - t
+    t = time.perf_counter()
+    for mu in mus:
+        sc = scene.load("cases/taylor_green_2d.toml",
+                        sets + [f"effects.physical_viscosity.mu={mu}"], t_end=t_end)
+        Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                   steps_per_frame=sc.steps_per_frame, log=lambda m: None).run()
+    return t_sweep, time.perf_counter() - t
+
+
 def processes(dx, members, t_end, tmp):
     """Whole-process wall times, compile and start-up included: ``jaxsph sweep`` once
     against ``jaxsph run`` once per member (what a user without the sweep would do)."""
@@ -124,6 +151,9 @@ def main():
     ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 0.05])
     ap.add_argument("--t-end", type=float, default=0.05)
     ap.add_argument("--repeat", type=int, default=3, help="fastest of this many runs")
+    ap.add_argument("--loop", action="store_true",
+                    help="also time, in one process and compile included, one sweep against "
+                         "one Simulation per member")
     ap.add_argument("--processes", action="store_true",
                     help="also time whole CLI processes: one sweep against one run per member")
     a = ap.parse_args()
@@ -149,6 +179,15 @@ def main():
         n, t1, tv, tf = rhs_ceiling(dx, a.members)
         print(f"| {n} | {t1:.3f} | {tv:.2f} | {tf:.2f} | {a.members * t1 / tv:.2f}x | "
               f"{a.members * t1 / tf:.2f}x |")
+    if a.loop:
+        print()
+        print(f"| N | `run_sweep` s | {a.members} x `Simulation(...).run()` s | speed-up |")
+        print("|---|---|---|---|")
+        for dx in a.dx:
+            n = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}"]).n_particles
+            t_sweep, t_loop = api_loop(dx, a.members, a.t_end)
+            print(f"| {n} | {t_sweep:.2f} | {t_loop:.2f} | {t_loop / t_sweep:.2f}x |")
+        print("One process, scene loading and compilation included on both sides.")
     if a.processes:
         import tempfile
         print()
