@@ -8,8 +8,8 @@ plus ``wall_crossing`` (a fluid particle outside the domain on a non-periodic ax
 are reported, not retried: a flagged member's frames after the flag are untrustworthy.
 
 With several devices the member axis is split over a 1D mesh ('member') with
-``NamedSharding`` (members padded to a multiple of the device count); XLA partitions
-the vmapped computation, no code change per device.  Across hosts, call
+``NamedSharding`` (members padded to a multiple of the device count), and each device
+runs its own members' vmapped chunk (``jax.shard_map``), no code change per device.  Across hosts, call
 ``jax.distributed.initialize()`` first: ``jax.devices()`` then lists every host's
 devices and the same mesh spans them.
 """
@@ -141,14 +141,26 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, cfg))(carry.state, p)
 
     put = lambda tree: tree  # noqa: E731
+    vfirst = jax.vmap(first)
     if nd > 1:
+        # each device runs its own members (shard_map): the members' pair gathers stay
+        # local (under a plain jit of the sharded vmap, XLA all-gathered every member's
+        # fields for the flat gathers of jaxsph.pairs), and each device decides its own
+        # neighbour rebuilds
         mesh = Mesh(np.array(devices), ("member",))
         sh = NamedSharding(mesh, P("member"))
         put = lambda tree: jax.device_put(tree, sh)  # noqa: E731
+        m_spec = P("member")
+        # check_vma=False: every value in the chunk is per device (the step counters
+        # too), which the varying-axes check of scan carries cannot see
+        vfirst = jax.shard_map(vfirst, mesh=mesh, in_specs=m_spec, out_specs=m_spec,
+                               check_vma=False)
+        frame = jax.shard_map(frame, mesh=mesh, in_specs=(m_spec, m_spec, m_spec, P()),
+                              out_specs=m_spec, check_vma=False)
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
-        carry, nbb = jax.jit(jax.vmap(first))(prm_b)
+        carry, nbb = jax.jit(vfirst)(prm_b)
         vframe = jax.jit(frame)
         if nd == 1:  # ahead of time, so compile and run times are separate
             vframe = vframe.lower(carry, nbb, prm_b, 0).compile()

@@ -94,11 +94,23 @@ print("SHARDED-OK")
 """
 
 
-def test_member_axis_sharded_over_four_cpu_devices():
+def test_member_axis_sharded_over_four_cpu_devices(tmp_path):
+    """Same summaries on 4 devices as on 1; and every compiled program of the sharded
+    sweep is free of cross-device collectives (each device runs its own members: the
+    flat pair gathers of jaxsph.pairs under a plain jit of the sharded vmap made XLA
+    all-gather every member's fields, 7 all-gathers per right-hand side)."""
     code = SHARDED.format(tg=TG, small=SMALL)
+    dump = tmp_path / "hlo"
     env = {**os.environ, "PYTHONPATH": ROOT,
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+           "XLA_FLAGS": f"--xla_force_host_platform_device_count=4 --xla_dump_to={dump} "
+                        "--xla_dump_hlo_as_text"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "SHARDED-OK" in r.stdout
+    texts = [f.read_text() for f in dump.glob("*after_optimizations.txt")]
+    assert texts
+    sharded = [t for t in texts if "num_partitions=4" in t]
+    assert sharded, "no 4-device program was compiled"
+    for op in ("all-gather(", "all-reduce(", "all-to-all(", "collective-permute("):
+        assert not any(op in t for t in sharded), op
