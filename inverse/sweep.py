@@ -9,9 +9,9 @@ are reported, not retried: a flagged member's frames after the flag are untrustw
 
 With several devices the member axis is split over a 1D mesh ('member') with
 ``NamedSharding`` (members padded to a multiple of the device count), and each device
-runs its own members' vmapped chunk (``jax.shard_map``), no code change per device.  Across hosts, call
-``jax.distributed.initialize()`` first: ``jax.devices()`` then lists every host's
-devices and the same mesh spans them.
+runs its own members' vmapped chunk (``jax.shard_map``), no code change per device.
+Across hosts, call ``jax.distributed.initialize()`` first: ``jax.devices()`` then
+lists every host's devices and the same mesh spans them.
 """
 from __future__ import annotations
 
