@@ -30,11 +30,13 @@ __all__ = ["Pairs", "displacement_fn", "minimum_image", "take", "segment_sum"]
 
 # -- gathers and scatters that stay flat under vmap ----------------------------------
 # Under ``jax.vmap`` (a sweep's member axis) ``a[j]`` with both ``a`` and ``j`` batched
-# lowers to a gather with a batch dimension, which XLA's CPU backend runs about 2x
-# slower than the same work as one flat system.  These two carry a vmap rule that
-# offsets the indices by member * n and does one flat gather / segment sum; jvp (hence
-# grad) rules are the plain linear maps.  Outside vmap they are exactly a[j] and
-# jax.ops.segment_sum.
+# lowers to a gather with a batch dimension, which XLA's CPU backend ran about 1.3x
+# slower than the same members as one flat system (one right-hand side, 32 members of
+# N = 400).  These two carry a vmap rule that offsets the indices by member * n and
+# does one flat gather / segment sum; their jvp (hence grad) rules are the plain linear
+# maps.  Outside vmap they are exactly a[j] and jax.ops.segment_sum.  A sharded member
+# axis needs ``jax.shard_map`` around the vmap (as ``inverse.sweep`` does): under a
+# plain jit, XLA all-gathers the members for the flat gather.
 
 def _offsets(size, n, like):
     return (jnp.arange(size, dtype=like.dtype) * n).reshape((size,) + (1,) * (like.ndim - 1))
@@ -76,10 +78,9 @@ def _segment_sum_fn(n: int):
     @seg.def_vmap
     def _vmap(size, batched, q, i):
         bq, bi = batched
-        if not bi:  # one list for all members: segment sums along axis 1
-            q = q if bq else jnp.broadcast_to(q, (size,) + q.shape)
-            return jax.vmap(lambda x: jax.ops.segment_sum(x, i, num_segments=n))(q), True
         q = q if bq else jnp.broadcast_to(q, (size,) + q.shape)
+        if not bi:  # one list for all members: segment sums along axis 1
+            return jax.vmap(lambda x: jax.ops.segment_sum(x, i, num_segments=n))(q), True
         # ids offset by member * n; padding ids (>= n) go past the last segment and drop
         flat = jax.ops.segment_sum(q.reshape((-1,) + q.shape[2:]),
                                    jnp.where(i < n, i + _offsets(size, n, i),
