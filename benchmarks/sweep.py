@@ -171,7 +171,7 @@ def main():
     print(f"Times exclude compilation (fastest of {a.repeat}); the sequential runs reuse "
           "one compiled chunk.")
     print()
-    print(f"One right-hand side, ms (fastest of 5): what batching the pair pass can give")
+    print("One right-hand side, ms (fastest of 5): what batching the pair pass can give")
     print(f"| N | one member | {a.members} vmapped | {a.members} as one flat system | "
           "sequential / vmapped | sequential / flat |")
     print("|---|---|---|---|---|---|")
