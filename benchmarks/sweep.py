@@ -2,9 +2,11 @@
 >= 3x faster).
 
     python benchmarks/sweep.py [--quick] [--members 32] [--dx 0.1 0.05] [--t-end 0.05]
-                               [--repeat 3] [--loop] [--processes]
+                               [--repeat 3] [--sod] [--loop] [--processes]
 
-Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  Main table: both sides compile
+Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  Main table: the sweep with the
+member batch size it picks for the machine (``run_sweep(member_batch=0)``) and with all
+members in one vmapped batch, against sequential runs; both sides compile
 once (the sequential side reuses one compiled chunk: mu is traced); times exclude
 compilation.  Second table: one right-hand side, one member / vmapped / the members as
 one flat system (the most batching the pair pass can give on this machine).  --loop:
@@ -27,38 +29,51 @@ from inverse import sweep  # noqa: E402
 from jaxsph import scene  # noqa: E402
 
 
-def measure(dx, members, t_end, repeat=3):
-    """(N, steps, vmapped s, sequential s, one member s, max rel. KE difference); each
-    time is the fastest of ``repeat`` runs."""
-    sc = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}",
-                                                   f"time.output_every={t_end}"],
-                    t_end=t_end)
-    mus = np.linspace(0.005, 0.05, members)
-    sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # warm caches (imports)
-    r = min((sweep.run_sweep(sc, {"mu": mus}, keep_frames=False) for _ in range(repeat)),
-            key=lambda x: x.run_s)
-    one = min((sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)
+#: main-table cases: (scene file, --set overrides, swept parameter, its range)
+CASES = {
+    "taylor_green": ("cases/taylor_green_2d.toml", [], "mu", (0.005, 0.05)),
+    "sod": ("cases/sod_shock_tube_1d.toml", [], "alpha", (0.1, 2.0)),
+}
+
+
+def measure(case, extra, members, t_end, repeat=3):
+    """(N, steps, sweep s, its member batch, sweep s with all members in one batch,
+    sequential s, one member s, max rel. KE difference); each time is the fastest of
+    ``repeat`` runs."""
+    path, sets, name, (lo, hi) = CASES[case]
+    sc = scene.load(path, sets + extra + [f"time.output_every={t_end}"], t_end=t_end)
+    vals = np.linspace(lo, hi, members)
+    sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False)  # warm caches (imports)
+    r = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False) for _ in range(repeat)),
+            key=lambda x: x.run_s)  # member batches picked for the machine
+    r_all = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, member_batch=members)
+                 for _ in range(repeat)), key=lambda x: x.run_s)  # all members at once
+    one = min((sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False)
                for _ in range(repeat)), key=lambda x: x.run_s)
-    # sequential: one Simulation (compiled once; mu is traced), run per member, each
-    # from its own initial carry (the leapfrog's first rates depend on mu)
+    # sequential: one Simulation (compiled once; the parameter is traced), run per
+    # member, each from its own initial carry (the leapfrog's first rates depend on it)
     from jaxsph.simulate import Simulation
     sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
                      steps_per_frame=sc.steps_per_frame, log=lambda m: None)
     init = jax.jit(sim._init_fn)
     nbrs0 = sim.nbrs
+    dtype = getattr(sc.params, name).dtype
     t_seq = np.inf
     for _ in range(repeat):
         seq = []
         t = time.perf_counter()
-        for mu in mus:
-            sim.params = dataclasses.replace(sc.params, mu=jnp.asarray(mu, sc.params.mu.dtype))
+        for v in vals:
+            sim.params = dataclasses.replace(sc.params, **{name: jnp.asarray(v, dtype)})
             sim.carry, sim.nbrs, sim.step0 = init(sc.state, sim.params, nbrs0.idx), nbrs0, 0
             s = sim.run()
-            seq.append(0.5 * float(np.sum(np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1))))
+            fluid = np.asarray(s.kind) == 0
+            seq.append(0.5 * float(np.sum((np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1))
+                                          [fluid])))
         t_seq = min(t_seq, time.perf_counter() - t)
     seq = np.array(seq)
     err = float(np.max(np.abs(seq - r.summary) / np.abs(seq)))
-    return sc.n_particles, sc.n_frames * sc.steps_per_frame, r.run_s, t_seq, one.run_s, err
+    return (sc.n_particles, sc.n_frames * sc.steps_per_frame, r.run_s, r.member_batch,
+            r_all.run_s, t_seq, one.run_s, err)
 
 
 def rhs_ceiling(dx, members, repeat=5):
@@ -151,6 +166,9 @@ def main():
     ap.add_argument("--dx", type=float, nargs="+", default=[0.1, 0.05])
     ap.add_argument("--t-end", type=float, default=0.05)
     ap.add_argument("--repeat", type=int, default=3, help="fastest of this many runs")
+    ap.add_argument("--sod", action="store_true",
+                    help="also the 1D Sod shock tube (float64, 980 particles), alpha swept "
+                         "(run last: it turns on float64)")
     ap.add_argument("--loop", action="store_true",
                     help="also time, in one process and compile included, one sweep against "
                          "one Simulation per member")
@@ -161,13 +179,19 @@ def main():
         a.members, a.t_end, a.dx = 8, 0.02, [0.1]
     print(f"Taylor-Green 2D, mu swept, {a.members} members, t_end = {a.t_end}, "
           f"{jax.devices()[0].platform} x {len(jax.devices())}, {os.cpu_count()} cores")
-    print("| N | steps | vmapped sweep s | sequential s | one member s | speed-up | "
+    print(f"| case | N | steps | sweep s (batches of B) | B | sweep s, all {a.members} in one "
+          "batch | sequential s | one member s | speed-up | speed-up, one batch | "
           "max rel. KE difference |")
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    def row(case, extra):
+        n, steps, t_vm, b, t_all, t_seq, t_one, err = measure(case, extra, a.members,
+                                                              a.t_end, a.repeat)
+        print(f"| {case} | {n} | {steps} | {t_vm:.3f} | {b} | {t_all:.3f} | {t_seq:.3f} | "
+              f"{t_one:.4f} | {t_seq / t_vm:.2f}x | {t_seq / t_all:.2f}x | {err:.1e} |",
+              flush=True)
+
     for dx in a.dx:
-        n, steps, t_vm, t_seq, t_one, err = measure(dx, a.members, a.t_end, a.repeat)
-        print(f"| {n} | {steps} | {t_vm:.3f} | {t_seq:.3f} | {t_one:.4f} | "
-              f"{t_seq / t_vm:.2f}x | {err:.1e} |")
+        row("taylor_green", [f"block.0.dx={dx}"])
     print(f"Times exclude compilation (fastest of {a.repeat}); the sequential runs reuse "
           "one compiled chunk.")
     print()
@@ -199,6 +223,14 @@ def main():
                 t_sweep, t_runs = processes(dx, a.members, a.t_end, tmp)
                 print(f"| {n} | {t_sweep:.1f} | {t_runs:.1f} | {t_runs / t_sweep:.2f}x |")
         print("Whole processes: start-up, compilation and output included.")
+    if a.sod:  # last: it turns on float64 for the rest of the process
+        jax.config.update("jax_enable_x64", True)
+        print()
+        print("| case | N | steps | sweep s (batches of B) | B | sweep s, all in one batch | "
+              "sequential s | one member s | speed-up | speed-up, one batch | "
+              "max rel. KE difference |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        row("sod", [])
 
 
 if __name__ == "__main__":

@@ -35,6 +35,9 @@ def add_parsers(sub):
     s.add_argument("--out", help="output HDF5 (default SCENE_sweep.h5)")
     s.add_argument("--observable", default="kinetic_energy",
                    help="summary per member: kinetic_energy, max_speed, max_density, front")
+    s.add_argument("--member-batch", type=int, default=0, metavar="B",
+                   help="members per vmapped batch on each device (0: all on an "
+                        "accelerator, as many as fit the caches on a CPU)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
 
@@ -105,11 +108,13 @@ def _sweep(args) -> int:
     log(f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} particles, "
         f"{sc.n_frames} frames x {sc.steps_per_frame} steps -> {out}")
     try:
-        r = sweep.run_sweep(sc, values, observable=args.observable, log=log)
+        r = sweep.run_sweep(sc, values, observable=args.observable,
+                            member_batch=args.member_batch, log=log)
     except sweep.SweepError as e:
         return _err(str(e))
     sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)
     print(sweep.summary_table(r))
-    log(f"jaxsph: {m} members on {r.devices} device(s): compile {r.compile_s:.2f} s, "
+    log(f"jaxsph: {m} members on {r.devices} device(s), {r.member_batch} per vmapped batch: "
+        f"compile {r.compile_s:.2f} s, "
         f"run {r.run_s:.2f} s -> {out}")
     return 0

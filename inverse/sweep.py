@@ -100,29 +100,73 @@ class SweepResult:
     capacity: int
     devices: int
     run_s: float
+    member_batch: int  # members per vmapped batch on each device
     compile_s: float  # with several devices the first frame's compile is in run_s
+
+
+#: pair slots (particles x neighbour capacity) one vmapped batch of members may hold on
+#: a CPU before it is split: measured, the fastest batch sizes (32 members, 10 steps):
+#: Taylor-Green N = 100: 8 to 32 members (1.26x a loop of runs), N = 400: 2 to 8
+#: (1.23x; 32 at once 1.04x), Sod N = 980 (float64, 165 neighbours): 1 (1.04x; 32 at
+#: once 0.57x).  Beyond the caches a batch of members is slower per particle.
+CPU_BATCH_PAIR_SLOTS = 2 ** 18
+
+
+def member_batch_size(n_members: int, n_pair_slots: int, platform: str) -> int:
+    """Members per vmapped batch: all of them on an accelerator; on a CPU at most as many
+    as fit :data:`CPU_BATCH_PAIR_SLOTS` pair slots (at least one), balanced over the
+    batches so that little padding is needed (32 members, room for 29: 2 x 16)."""
+    if platform != "cpu":
+        return n_members
+    most = max(1, min(n_members, CPU_BATCH_PAIR_SLOTS // max(n_pair_slots, 1)))
+    n_batches = -(-n_members // most)
+    return -(-n_members // n_batches)  # balanced: the least padding for that many batches
+
+
+def _in_batches(fn, size: int, n_batched: int):
+    """fn over the leading member axis of its first ``n_batched`` arguments, in batches
+    of ``size`` members one after another (``lax.map``), each batch vmapped inside fn."""
+    def batched(*args):
+        b, rest = args[:n_batched], args[n_batched:]
+        m = jax.tree_util.tree_leaves(b)[0].shape[0]
+        if size >= m:
+            return fn(*args)
+        split = lambda t: jax.tree_util.tree_map(  # noqa: E731
+            lambda a: a.reshape((m // size, size) + a.shape[1:]), t)
+        out = jax.lax.map(lambda bb: fn(*bb, *rest), split(b))
+        return jax.tree_util.tree_map(lambda a: a.reshape((m,) + a.shape[2:]), out)
+    return batched
 
 
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.5, devices=None, keep_frames: bool = True,
-              log=None) -> SweepResult:
-    """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays)."""
+              member_batch: int = 0, log=None) -> SweepResult:
+    """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays).
+
+    ``member_batch``: members per vmapped batch on each device (batches run one after
+    another in the same compiled program); 0 picks :func:`member_batch_size`."""
     import time
     if observable not in SUMMARIES:
         raise SweepError(f"--observable: unknown {observable!r}{suggest(observable, SUMMARIES)}")
+    if member_batch < 0:
+        raise SweepError(f"--member-batch must be >= 0 (0: automatic), not {member_batch}")
     cfg, st0, prm0 = sc.cfg, sc.state, sc.params
     m = len(next(iter(values.values())))
     devices = list(devices if devices is not None else jax.devices())
     nd = len(devices)
-    mp = -(-m // nd) * nd  # padded to a multiple of the device count
+    search = neighbours.make(cfg, warn=False)
+    nbrs = neighbours.allocate_with_room(search, st0.x, capacity_factor)
+    local = -(-m // nd)  # members per device
+    batch = member_batch or member_batch_size(local, int(np.prod(nbrs.idx.shape)),
+                                              devices[0].platform)
+    batch = min(batch, local)
+    local = -(-local // batch) * batch
+    mp = local * nd  # padded to a multiple of the device count and the batch size
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], mp - m, 0)])  # noqa: E731
     dtype = prm0.alpha.dtype
     prm_b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (mp,) + a.shape), prm0)
     prm_b = type(prm0)(**{**prm_b.__dict__,
                           **{n: jnp.asarray(pad(np.asarray(v)), dtype) for n, v in values.items()}})
-    search = neighbours.make(cfg, warn=False)
-    n = st0.n
-    nbrs = neighbours.allocate_with_room(search, st0.x, capacity_factor)
     cap = nbrs.idx.shape[-1]
     init, _, _ = simulate.make_step(cfg)
     # members=True: one neighbour rebuild decision for all members per block (under a
@@ -141,7 +185,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, cfg))(carry.state, p)
 
     put = lambda tree: tree  # noqa: E731
-    vfirst = jax.vmap(first)
+    vfirst = _in_batches(jax.vmap(first), batch, 1)
+    frame = _in_batches(frame, batch, 3)
     if nd > 1:
         # each device runs its own members (shard_map): the members' pair gathers stay
         # local (under a plain jit of the sharded vmap, XLA all-gathered every member's
@@ -189,7 +234,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
                        summary=summary[:m], observable=observable, capacity=cap, devices=nd,
-                       run_s=run_s, compile_s=compile_s)
+                       run_s=run_s, compile_s=compile_s, member_batch=batch)
 
 
 def member_flags(r: SweepResult, i: int) -> str:
@@ -220,6 +265,7 @@ def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool =
         f.attrs["members"] = len(r.summary)
         f.attrs["capacity"] = r.capacity
         f.attrs["devices"] = r.devices
+        f.attrs["member_batch"] = r.member_batch
         f["time"] = r.times
         for k, v in r.values.items():
             f[f"params/{k}"] = v

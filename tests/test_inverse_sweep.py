@@ -36,6 +36,33 @@ def test_vmapped_members_match_sequential_runs():
     assert r.summary[0] > r.summary[1] > r.summary[2]  # more viscosity, less energy
 
 
+@pytest.mark.parametrize("batch", [1, 2])
+def test_member_batches_match_sequential_runs(batch):
+    """Members run in vmapped batches one after another (lax.map) give each member's own
+    run: 5 members in batches of 1 or 2 (padded to 5 or 6)."""
+    sc = load(TG, SMALL, t_end=0.02)
+    mus = np.array([0.005, 0.01, 0.02, 0.03, 0.05])
+    r = sweep.run_sweep(sc, {"mu": mus}, member_batch=batch)
+    assert r.member_batch == batch and r.summary.shape == (5,)
+    assert r.frames["position"].shape == (5, sc.n_frames + 1, sc.n_particles, 2)
+    for i in (0, 3, 4):  # first, inside the last full batch, the padded last one
+        assert r.summary[i] == pytest.approx(_sequential_ke(mus[i]), rel=1e-10)
+    with pytest.raises(sweep.SweepError, match="member-batch"):
+        sweep.run_sweep(sc, {"mu": mus}, member_batch=-1)
+
+
+def test_automatic_member_batch():
+    """All members at once on an accelerator; on a CPU as many as fit the pair-slot
+    budget, at least one."""
+    budget = sweep.CPU_BATCH_PAIR_SLOTS
+    assert sweep.member_batch_size(32, 10 ** 6, "gpu") == 32
+    assert sweep.member_batch_size(32, budget // 8, "cpu") == 8
+    assert sweep.member_batch_size(32, budget // 100, "cpu") == 32
+    assert sweep.member_batch_size(32, 2 * budget, "cpu") == 1
+    assert sweep.member_batch_size(32, budget // 29, "cpu") == 16  # balanced, no padding
+    assert sweep.member_batch_size(30, budget // 8, "cpu") == 8    # 4 batches, 2 padded
+
+
 def test_grid_parse_and_errors():
     vals = sweep.grid([sweep.parse_param("alpha=0.1:2.0:3"), sweep.parse_param("beta=1,2")])
     assert len(vals["alpha"]) == 6 and sorted(set(vals["beta"])) == [1.0, 2.0]
