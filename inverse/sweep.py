@@ -175,9 +175,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
                                 members=True)
     summ = SUMMARIES[observable]
 
-    def first(p):
-        nb1 = search.update(st0.x, nbrs)
-        return init(st0, p, nb1.idx), nb1
+    def first(p, st, nb):
+        nb1 = search.update(st.x, nb)
+        return init(st, p, nb1.idx), nb1
 
     def frame(carry, nb, p, step0):
         carry, nb, f, _ = chunk(carry, nb, p, step0)
@@ -185,7 +185,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, cfg))(carry.state, p)
 
     put = lambda tree: tree  # noqa: E731
-    vfirst = _in_batches(jax.vmap(first), batch, 1)
+    # the initial state and list are arguments, not constants: as constants XLA folded
+    # the members' first right-hand side at compile time (3.6 s for 32 Sod members)
+    vfirst = _in_batches(jax.vmap(first, in_axes=(0, None, None)), batch, 1)
     frame = _in_batches(frame, batch, 3)
     if nd > 1:
         # each device runs its own members (shard_map): the members' pair gathers stay
@@ -198,14 +200,14 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         m_spec = P("member")
         # check_vma=False: every value in the chunk is per device (the step counters
         # too), which the varying-axes check of scan carries cannot see
-        vfirst = jax.shard_map(vfirst, mesh=mesh, in_specs=m_spec, out_specs=m_spec,
-                               check_vma=False)
+        vfirst = jax.shard_map(vfirst, mesh=mesh, in_specs=(m_spec, P(), P()),
+                               out_specs=m_spec, check_vma=False)
         frame = jax.shard_map(frame, mesh=mesh, in_specs=(m_spec, m_spec, m_spec, P()),
                               out_specs=m_spec, check_vma=False)
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
-        carry, nbb = jax.jit(vfirst)(prm_b)
+        carry, nbb = jax.jit(vfirst)(prm_b, st0, nbrs)
         vframe = jax.jit(frame)
         if nd == 1:  # ahead of time, so compile and run times are separate
             vframe = vframe.lower(carry, nbb, prm_b, 0).compile()
