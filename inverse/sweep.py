@@ -208,9 +208,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     with neighbours.quiet():
         prm_b = put(prm_b)
         carry, nbb = jax.jit(vfirst)(prm_b, st0, nbrs)
-        vframe = jax.jit(frame)
-        if nd == 1:  # ahead of time, so compile and run times are separate
-            vframe = vframe.lower(carry, nbb, prm_b, 0).compile()
+        # ahead of time, so compile and run times are separate (sharded too)
+        vframe = jax.jit(frame).lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0
     take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
                       "density": np.asarray(s.rho)}
