@@ -2,7 +2,8 @@
 
     jaxsph calibrate CALIB.toml [--iterations N] [--history FILE.json] [--quiet]
     jaxsph sweep CASE.toml --param alpha=0.1:2.0:32 [--param beta=...] [--set ...]
-                 [--t-end T] [--out FILE.h5] [--observable NAME] [--overwrite] [--quiet]
+                 [--t-end T] [--out FILE.h5] [--observable NAME] [--member-batch B]
+                 [--cpu-devices K] [--overwrite] [--quiet]
 
 Bad input: one line ``jaxsph: error: ...`` and exit status 2, as ``jaxsph run``.
 """
@@ -38,6 +39,9 @@ def add_parsers(sub):
     s.add_argument("--member-batch", type=int, default=0, metavar="B",
                    help="members per vmapped batch on each device (0: all on an "
                         "accelerator, as many as fit the caches on a CPU)")
+    s.add_argument("--cpu-devices", type=int, default=0, metavar="K",
+                   help="split a CPU into K JAX devices, the members shared out over "
+                        "them (0: one per core; 1: one device)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
 
@@ -97,6 +101,7 @@ def _sweep(args) -> int:
     from . import sweep
     log = _log(args.quiet)
     try:
+        sweep.split_cpu(args.cpu_devices)  # before the scene makes any JAX array
         values = sweep.grid([sweep.parse_param(p) for p in args.param])
         sc = load(args.scene, args.set, t_end=args.t_end)
     except (SceneError, sweep.SweepError) as e:

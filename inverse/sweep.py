@@ -12,10 +12,15 @@ With several devices the member axis is split over a 1D mesh ('member') with
 runs its own members' vmapped chunk (``jax.shard_map``), no code change per device.
 Across hosts, call ``jax.distributed.initialize()`` first: ``jax.devices()`` then
 lists every host's devices and the same mesh spans them.
+
+On a CPU, :func:`split_cpu` (before JAX runs anything; ``jaxsph sweep`` does it) makes
+one JAX device per core, so that members run side by side on the cores instead of each
+member's operations being split over them.
 """
 from __future__ import annotations
 
 import itertools
+import os
 from dataclasses import dataclass
 
 import jax
@@ -30,7 +35,7 @@ from . import observables
 from .problem import PARAM_NAMES, suggest
 
 __all__ = ["parse_param", "grid", "SUMMARIES", "SweepResult", "run_sweep", "write_hdf5",
-           "summary_table"]
+           "summary_table", "split_cpu"]
 
 
 class SweepError(ValueError):
@@ -110,6 +115,34 @@ class SweepResult:
 #: (1.23x; 32 at once 1.04x), Sod N = 980 (float64, 165 neighbours): 1 (1.04x; 32 at
 #: once 0.57x).  Beyond the caches a batch of members is slower per particle.
 CPU_BATCH_PAIR_SLOTS = 2 ** 18
+
+
+def split_cpu(n: int = 0) -> int:
+    """Make the CPU ``n`` JAX devices (0: one per core available to this process).
+
+    A sweep shards its members over the devices, so each core runs its own members
+    instead of both cores sharing every operation of one member.  Measured on a 2-core
+    CPU (``benchmarks/sweep.py --sod``, 32 members against 32 sequential runs compiled
+    once, one run): one device -> two, Taylor-Green N = 100 0.96x -> 1.55x, N = 400
+    0.99x -> 1.27x, Sod 0.88x -> 1.10x.  Only possible before JAX has run anything.  Returns the count set,
+    or 0 where it was left alone: ``n`` = 1, JAX has started already, or the user chose
+    it (``XLA_FLAGS=--xla_force_host_platform_device_count``, ``JAX_NUM_CPU_DEVICES``).
+    GPU and TPU devices are not affected.
+    """
+    if n < 0:
+        raise SweepError(f"the CPU device count must be >= 0 (0: one per core), not {n}")
+    if ("xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
+            or "JAX_NUM_CPU_DEVICES" in os.environ):
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    n = n or cores or 1
+    if n == 1:
+        return 0
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backends already initialised
+        return 0
+    return n
 
 
 def member_batch_size(n_members: int, n_pair_slots: int, platform: str) -> int:

@@ -84,6 +84,32 @@ def test_wall_crossing_flag():
     assert bool(sweep._wall_crossing(s2, sc.cfg))
 
 
+def test_cli_sweep_splits_the_cpu_into_devices_with_the_same_results(tmp_path):
+    """``jaxsph sweep --cpu-devices 2`` (a process of its own, as a user runs it) shards
+    the members over two CPU devices; every stored field equals the one-device run's
+    bit for bit (members are independent: no cross-device arithmetic)."""
+    runs = {}
+    for k in (2, 1):
+        out = tmp_path / f"s{k}.h5"
+        r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", TG, "--param",
+                            "mu=0.005:0.05:5", "--t-end", "0.02", "--out", str(out),
+                            "--cpu-devices", str(k)] + sum([["--set", s] for s in SMALL], []),
+                           capture_output=True, text=True, cwd=ROOT,
+                           env={**os.environ, "PYTHONPATH": ROOT})
+        assert r.returncode == 0, r.stderr
+        assert f"5 members on {k} device(s)" in r.stderr
+        with h5py.File(out) as f:
+            runs[k] = {key: f[key][:] for key in ("position", "velocity", "density", "flags",
+                                                  "summary/kinetic_energy")}
+    for key, a in runs[1].items():
+        np.testing.assert_array_equal(runs[2][key], a, err_msg=key)
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", TG, "--param", "mu=0:1:2",
+                        "--cpu-devices", "-1"], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == 2 and r.stderr.strip() == (
+        "jaxsph: error: the CPU device count must be >= 0 (0: one per core), not -1")
+
+
 def test_cli_sweep_writes_member_axis(tmp_path, capsys):
     out = tmp_path / "s.h5"
     rc = main(["sweep", TG, "--param", "mu=0.01:0.03:2", "--param", "c0=8,10", "--t-end", "0.02",
