@@ -3,10 +3,14 @@
 
     python benchmarks/sweep.py [--quick] [--members 32] [--dx 0.1 0.05] [--t-end 0.05]
                                [--repeat 3] [--sod] [--loop] [--processes]
+                               [--cpu-devices K]
 
-Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  Main table: the sweep with the
-member batch size it picks for the machine (``run_sweep(member_batch=0)``) and with all
-members in one vmapped batch, against sequential runs; both sides compile
+Case: 2D Taylor-Green, mu swept over [0.005, 0.05].  The CPU is split into K JAX devices
+first (``inverse.sweep.split_cpu``; 0, the default: one per core, as ``jaxsph sweep``
+does).  Main table: the sweep as ``jaxsph sweep`` runs it (members sharded over the
+devices, the member batch size it picks, ``run_sweep(member_batch=0)``), the same on one
+device, and on one device with all members in one vmapped batch, against sequential runs
+(on one device); both sides compile
 once (the sequential side reuses one compiled chunk: mu is traced); times exclude
 compilation.  Second table: one right-hand side, one member / vmapped / the members as
 one flat system (the most batching the pair pass can give on this machine).  --loop:
@@ -37,18 +41,22 @@ CASES = {
 
 
 def measure(case, extra, members, t_end, repeat=3):
-    """(N, steps, sweep s, its member batch, sweep s with all members in one batch,
-    sequential s, one member s, max rel. KE difference); each time is the fastest of
-    ``repeat`` runs."""
+    """(N, steps, sweep s, its member batch, sweep s on one device, sweep s on one device
+    with all members in one batch, sequential s, one member s, max rel. KE difference);
+    each time is the fastest of ``repeat`` runs."""
     path, sets, name, (lo, hi) = CASES[case]
     sc = scene.load(path, sets + extra + [f"time.output_every={t_end}"], t_end=t_end)
     vals = np.linspace(lo, hi, members)
+    dev1 = jax.devices()[:1]
     sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False)  # warm caches (imports)
     r = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False) for _ in range(repeat)),
-            key=lambda x: x.run_s)  # member batches picked for the machine
-    r_all = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, member_batch=members)
+            key=lambda x: x.run_s)  # all devices, member batches picked for the machine
+    r_1 = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, devices=dev1)
+               for _ in range(repeat)), key=lambda x: x.run_s)  # one device
+    r_all = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, member_batch=members,
+                                 devices=dev1)
                  for _ in range(repeat)), key=lambda x: x.run_s)  # all members at once
-    one = min((sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False)
+    one = min((sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False, devices=dev1)
                for _ in range(repeat)), key=lambda x: x.run_s)
     # sequential: one Simulation (compiled once; the parameter is traced), run per
     # member, each from its own initial carry (the leapfrog's first rates depend on it)
@@ -72,8 +80,9 @@ def measure(case, extra, members, t_end, repeat=3):
         t_seq = min(t_seq, time.perf_counter() - t)
     seq = np.array(seq)
     err = float(np.max(np.abs(seq - r.summary) / np.abs(seq)))
+    err = max(err, float(np.max(np.abs(r_1.summary - r.summary) / np.abs(seq))))
     return (sc.n_particles, sc.n_frames * sc.steps_per_frame, r.run_s, r.member_batch,
-            r_all.run_s, t_seq, one.run_s, err)
+            r_1.run_s, r_all.run_s, t_seq, one.run_s, err)
 
 
 def rhs_ceiling(dx, members, repeat=5):
@@ -174,21 +183,31 @@ def main():
                          "one Simulation per member")
     ap.add_argument("--processes", action="store_true",
                     help="also time whole CLI processes: one sweep against one run per member")
+    ap.add_argument("--cpu-devices", type=int, default=0, metavar="K",
+                    help="split a CPU into K devices first (0: one per core; 1: one device)")
     a = ap.parse_args()
+    sweep.split_cpu(a.cpu_devices)  # before JAX runs anything
     if a.quick:
         a.members, a.t_end, a.dx = 8, 0.02, [0.1]
     print(f"Taylor-Green 2D, mu swept, {a.members} members, t_end = {a.t_end}, "
           f"{jax.devices()[0].platform} x {len(jax.devices())}, {os.cpu_count()} cores")
-    print(f"| case | N | steps | sweep s (batches of B) | B | sweep s, all {a.members} in one "
-          "batch | sequential s | one member s | speed-up | speed-up, one batch | "
-          "max rel. KE difference |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    nd = len(jax.devices())
+
+    def header():
+        print(f"| case | N | steps | sweep s ({nd} devices, batches of B) | B | sweep s, one "
+              f"device | sweep s, one device, all {a.members} in one batch | sequential s | "
+              "one member s | speed-up | speed-up, one device | speed-up, one batch | "
+              "max rel. KE difference |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+    header()
+
     def row(case, extra):
-        n, steps, t_vm, b, t_all, t_seq, t_one, err = measure(case, extra, a.members,
-                                                              a.t_end, a.repeat)
-        print(f"| {case} | {n} | {steps} | {t_vm:.3f} | {b} | {t_all:.3f} | {t_seq:.3f} | "
-              f"{t_one:.4f} | {t_seq / t_vm:.2f}x | {t_seq / t_all:.2f}x | {err:.1e} |",
-              flush=True)
+        n, steps, t_vm, b, t_1, t_all, t_seq, t_one, err = measure(
+            case, extra, a.members, a.t_end, a.repeat)
+        print(f"| {case} | {n} | {steps} | {t_vm:.3f} | {b} | {t_1:.3f} | {t_all:.3f} | "
+              f"{t_seq:.3f} | {t_one:.4f} | {t_seq / t_vm:.2f}x | {t_seq / t_1:.2f}x | "
+              f"{t_seq / t_all:.2f}x | {err:.1e} |", flush=True)
 
     for dx in a.dx:
         row("taylor_green", [f"block.0.dx={dx}"])
@@ -226,10 +245,7 @@ def main():
     if a.sod:  # last: it turns on float64 for the rest of the process
         jax.config.update("jax_enable_x64", True)
         print()
-        print("| case | N | steps | sweep s (batches of B) | B | sweep s, all in one batch | "
-              "sequential s | one member s | speed-up | speed-up, one batch | "
-              "max rel. KE difference |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        header()
         row("sod", [])
 
 
