@@ -124,10 +124,10 @@ def split_cpu(n: int = 0) -> int:
     instead of both cores sharing every operation of one member.  Measured on a 2-core
     CPU (``benchmarks/sweep.py --sod``, 32 members against 32 sequential runs compiled
     once, one run): one device -> two, Taylor-Green N = 100 0.96x -> 1.55x, N = 400
-    0.99x -> 1.27x, Sod 0.88x -> 1.10x.  Only possible before JAX has run anything.  Returns the count set,
-    or 0 where it was left alone: ``n`` = 1, JAX has started already, or the user chose
-    it (``XLA_FLAGS=--xla_force_host_platform_device_count``, ``JAX_NUM_CPU_DEVICES``).
-    GPU and TPU devices are not affected.
+    0.99x -> 1.27x, Sod 0.88x -> 1.10x.  Only possible before JAX has run anything.
+    Returns the count set, or 0 where it was left alone: ``n`` = 1, JAX has started
+    already, or the user chose it (``XLA_FLAGS=--xla_force_host_platform_device_count``,
+    ``JAX_NUM_CPU_DEVICES``).  GPU and TPU devices are not affected.
     """
     if n < 0:
         raise SweepError(f"the CPU device count must be >= 0 (0: one per core), not {n}")
