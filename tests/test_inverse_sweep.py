@@ -17,6 +17,12 @@ TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
 SMALL = ["block.0.dx=0.1", 'scene.dtype="float64"', "time.output_every=0.01"]
 
 
+def _jaxsph(*args):
+    """``jaxsph ARGS`` in a process of its own, as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "jaxsph.cli", *args], capture_output=True,
+                          text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
+
+
 def _sequential_ke(mu):
     sc = load(TG, SMALL + [f"effects.physical_viscosity.mu={mu}"], t_end=0.02)
     sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
@@ -91,11 +97,8 @@ def test_cli_sweep_splits_the_cpu_into_devices_with_the_same_results(tmp_path):
     runs = {}
     for k in (2, 1):
         out = tmp_path / f"s{k}.h5"
-        r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", TG, "--param",
-                            "mu=0.005:0.05:5", "--t-end", "0.02", "--out", str(out),
-                            "--cpu-devices", str(k)] + sum([["--set", s] for s in SMALL], []),
-                           capture_output=True, text=True, cwd=ROOT,
-                           env={**os.environ, "PYTHONPATH": ROOT})
+        r = _jaxsph("sweep", TG, "--param", "mu=0.005:0.05:5", "--t-end", "0.02", "--out",
+                    str(out), "--cpu-devices", str(k), *sum([["--set", s] for s in SMALL], []))
         assert r.returncode == 0, r.stderr
         assert f"5 members on {k} device(s)" in r.stderr
         with h5py.File(out) as f:
@@ -103,9 +106,7 @@ def test_cli_sweep_splits_the_cpu_into_devices_with_the_same_results(tmp_path):
                                                   "summary/kinetic_energy")}
     for key, a in runs[1].items():
         np.testing.assert_array_equal(runs[2][key], a, err_msg=key)
-    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", TG, "--param", "mu=0:1:2",
-                        "--cpu-devices", "-1"], capture_output=True, text=True, cwd=ROOT,
-                       env={**os.environ, "PYTHONPATH": ROOT})
+    r = _jaxsph("sweep", TG, "--param", "mu=0:1:2", "--cpu-devices", "-1")
     assert r.returncode == 2 and r.stderr.strip() == (
         "jaxsph: error: the CPU device count must be >= 0 (0: one per core), not -1")
 
@@ -121,9 +122,7 @@ def test_cli_sweep_writes_member_axis(tmp_path, capsys):
         assert f["params/mu"].shape == (4,) and f["summary/kinetic_energy"].shape == (4,)
         assert f["position"].shape[0] == 4 and f["position"].shape[1] == f["time"].shape[0]
         assert f["flags"][:].tolist() == [0, 0, 0, 0]
-    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", TG, "--param", "alpah=0:1:2"],
-                       capture_output=True, text=True, cwd=ROOT,
-                       env={**os.environ, "PYTHONPATH": ROOT})
+    r = _jaxsph("sweep", TG, "--param", "alpah=0:1:2")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == [
         "jaxsph: error: --param: unknown parameter 'alpah' (did you mean 'alpha'?); known: "
