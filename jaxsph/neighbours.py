@@ -17,6 +17,7 @@ periodic axes alone, so pairs stay exact.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -59,14 +60,18 @@ def uses_cell_list(cfg) -> bool:
     return bool(np.all(cutoff(cfg) < cell_box(cfg) / 3.0))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class NeighbourSearch:
-    """allocate(x) -> list, update(x, list) -> list; ``shift`` maps x into the cell box."""
+    """allocate(x) -> list, update(x, list) -> list; ``shift`` maps x into the cell box.
+
+    Compared and hashed by identity: :func:`make` returns the same object for the same
+    (cfg, capacity multiplier), so programs built on it can be memoised."""
 
     fns: object
     origin: np.ndarray
     cfg: object
     rebuild_fns: object = None  # the same cut-off with dr_threshold = 0 (always rebuilds)
+    cell_list_fns: object = None  # the one cell list every allocation carries (see allocate)
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
@@ -74,6 +79,11 @@ class NeighbourSearch:
     def allocate(self, x, capacity: int | None = None):
         with quiet():
             nbrs = self.fns.allocate(self.shift(x))
+        if nbrs.cell_list_fn is not None and self.cell_list_fns is not None:
+            # jax-md makes new cell-list functions at every allocation, equal to these
+            # (same box, cell size, multiplier); they are the list's static pytree data,
+            # so a new object would make every program taking the list trace again
+            nbrs = nbrs.set(cell_list_fn=self.cell_list_fns)
         if capacity is not None:
             nbrs = with_capacity(nbrs, capacity, x.shape[0])
         return nbrs
@@ -114,22 +124,34 @@ def make(cfg, *, warn: bool = True, capacity_multiplier: float = 1.25) -> Neighb
 
     ``capacity_multiplier`` also sets the cell list's spare room per cell; the run
     raises it after an overflow.  jax-md has no 1D cell list, so 1D runs use all pairs.
+    Memoised on (cfg, capacity_multiplier): the same configuration gets the same
+    search, so the programs compiled on it (jax-md's, and jaxsph's chunks) are reused.
     """
-    disp = displacement_fn(cfg)
-    box = cell_box(cfg)
-    all_pairs = cfg.dim == 1 or not uses_cell_list(cfg)
-    if warn and all_pairs:
+    if warn and (cfg.dim == 1 or not uses_cell_list(cfg)):
         why = ("jax-md has no cell list in 1D" if cfg.dim == 1 else
                f"the domain is narrower than 3 neighbour cut-offs ({cutoff(cfg):.4g}) on "
                f"some axis")
         warnings.warn(f"{why}, so the neighbour list is built from all pairs "
                       f"(time and memory ~ N^2 per rebuild)", RuntimeWarning, stacklevel=2)
+    return _make(cfg, float(capacity_multiplier))
+
+
+@functools.lru_cache(maxsize=64)
+def _make(cfg, capacity_multiplier: float) -> NeighbourSearch:
+    disp = displacement_fn(cfg)
+    box = cell_box(cfg)
+    all_pairs = cfg.dim == 1 or not uses_cell_list(cfg)
     # jax-md lists pairs within r_cutoff + dr_threshold: kappa h_max + skin for both
+    r_list = get_kernel(cfg.kernel).kappa * cfg.h_max + cfg.skin
     make_fns = lambda thr: partition.neighbor_list(  # noqa: E731
-        disp, jnp.asarray(box), get_kernel(cfg.kernel).kappa * cfg.h_max + cfg.skin - thr,
-        dr_threshold=thr, capacity_multiplier=capacity_multiplier,
-        disable_cell_list=all_pairs, format=_fmt(cfg))
-    return NeighbourSearch(make_fns(0.5 * cfg.skin), cell_origin(cfg), cfg, make_fns(0.0))
+        disp, jnp.asarray(box), r_list - thr, dr_threshold=thr,
+        capacity_multiplier=capacity_multiplier, disable_cell_list=all_pairs,
+        format=_fmt(cfg))
+    # the cell list jax-md's allocate builds: cells of the list's cut-off in its box
+    cells = None if all_pairs else partition.cell_list(jnp.asarray(box), r_list,
+                                                       capacity_multiplier)
+    return NeighbourSearch(make_fns(0.5 * cfg.skin), cell_origin(cfg), cfg, make_fns(0.0),
+                           cells)
 
 
 def rounded_capacity(occupancy: int, n: int, dense: bool, factor: float = 1.25) -> int:

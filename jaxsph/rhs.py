@@ -25,6 +25,7 @@ Terms (``TERMS``; the scene's ``[effects]`` names them):
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional
 
@@ -107,8 +108,12 @@ def _grad_h_kernel(pairs, state, params, cfg, kern):
     return rho, h, 0.5 * (w_i + w_j), 0.5 * (f_i + f_j), f_i, f_j, omega
 
 
+@functools.lru_cache(maxsize=64)
 def make_rhs(cfg: Config):
-    """rhs(state, params, idx) -> (Rates, Aux) for the static configuration ``cfg``."""
+    """rhs(state, params, idx) -> (Rates, Aux) for the static configuration ``cfg``.
+
+    Memoised on ``cfg`` (a pure function of it): equal configurations get the same
+    function, so JAX's compilation caches serve every program built on it."""
     kern = kernels.get(cfg.kernel)
     eos = eos_mod.get(cfg.eos)
     unknown = [e for e in cfg.effects if e not in TERMS]

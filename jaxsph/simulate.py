@@ -22,6 +22,7 @@ box: its pairs would be missed).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time as _time
@@ -39,7 +40,7 @@ from .rhs import make_rhs
 from .state import Config, Params, State
 
 __all__ = ["CHECKPOINTS", "FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
-           "Simulation", "describe_flags"]
+           "Simulation", "describe_flags", "clear_caches"]
 
 OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING, RHO_RANGE, NEGATIVE_U, LEFT_DOMAIN = (
     1, 2, 4, 8, 16, 32, 64, 128)
@@ -125,8 +126,14 @@ def _wrap_periodic(cfg: Config):
     return wrap
 
 
+@functools.lru_cache(maxsize=64)
 def make_step(cfg: Config):
-    """step(carry, idx, params) -> carry: one time step with a fixed neighbour list."""
+    """step(carry, idx, params) -> carry: one time step with a fixed neighbour list.
+
+    This and :func:`make_chunk` are memoised on their (static) arguments, as
+    :func:`jaxsph.rhs.make_rhs` and :func:`jaxsph.neighbours.make` are: a loop of runs
+    of one configuration (a parameter study, a test suite) builds each program once, and
+    JAX's caches then compile it once, since its Python function is the same object."""
     rhs = make_rhs(cfg)
     integ = integrators.get(cfg)
 
@@ -139,6 +146,7 @@ def make_step(cfg: Config):
     return init, step, rhs
 
 
+@functools.lru_cache(maxsize=64)
 def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
                members: bool = False):
     """chunk(carry, nbrs, params, step0) -> (carry, nbrs, flags, first_bad_step).
@@ -287,6 +295,23 @@ def carry_from_arrays(template: Carry, arrays: dict) -> Carry:
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
+def clear_caches():
+    """Forget the memoised programs (:func:`make_chunk`, :func:`make_step`,
+    :func:`jaxsph.rhs.make_rhs`, :func:`jaxsph.neighbours.make`), so that JAX can free
+    their compiled code; the next run of each configuration compiles again.  Results do
+    not depend on it: every memoised builder is a pure function of its arguments."""
+    for f in (make_chunk, make_step, _diagnostics, make_rhs, neighbours._make):
+        f.cache_clear()
+
+
+@functools.lru_cache(maxsize=64)
+def _diagnostics(cfg: Config, search):
+    """aux(state, params, nbrs): the right-hand side's Aux after a list update, jitted
+    (memoised like :func:`make_chunk`)."""
+    rhs = make_rhs(cfg)
+    return jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
+
+
 def plan_steps(t_frame: float, dt_max: float, k: int) -> tuple[int, int, float]:
     """Steps per frame (a multiple of k), the block length and dt <= dt_max."""
     n = max(1, math.ceil(t_frame / dt_max * (1 - 1e-12)))
@@ -360,9 +385,8 @@ class Simulation:
         """The output diagnostics (neighbour update + right-hand side) as one compiled
         program; rebuilt whenever the neighbour search changes.  (Run eagerly, the update
         cost 0.6 to 2 s per frame and dominated runs with frequent output.)"""
-        search, rhs = self.search, self._rhs
-        self._diag_search = search
-        self._diag = jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
+        self._diag_search = self.search
+        self._diag = _diagnostics(self.cfg, self.search)
 
     def _compile(self):
         t = _time.perf_counter()
