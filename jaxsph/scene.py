@@ -225,11 +225,21 @@ def parse_override(text: str):
 def _apply_override(raw, keys, val, file):
     d = raw
     for k in keys[:-1]:
-        if isinstance(d, list):
+        if isinstance(d, list):  # [[block]] tables: by index or by name
+            named = [b for b in d if isinstance(b, dict) and b.get("name") == k]
+            if len(named) > 1:
+                raise SceneError(f"{len(named)} blocks are named {k!r}: use the index",
+                                 file=file, key=".".join(keys))
+            if named:
+                d = named[0]
+                continue
             try:
                 d = d[int(k)]
             except (ValueError, IndexError):
-                raise SceneError(f"no block {k!r}", file=file, key=".".join(keys)) from None
+                names = [str(b["name"]) for b in d if isinstance(b, dict) and "name" in b]
+                have = f"0 to {len(d) - 1}" + (f" or a name: {', '.join(names)}" if names else "")
+                raise SceneError(f"no block {k!r} (blocks: {have})", file=file,
+                                 key=".".join(keys)) from None
             continue
         d = d.setdefault(k, {})
         if not isinstance(d, (dict, list)):

@@ -179,7 +179,11 @@ ROWS = [
     ("set-empty-key", S("=1"), None, "--set expects section.key=value, got '=1'"),
     ("set-into-value", S("scene.name.x=1"), None,
      "{scene}: scene.name.x: 'name' is a value, not a table"),
-    ("set-no-block", S("block.3.dx=1.0"), None, "{scene}: block.3.dx: no block '3'"),
+    ("set-no-block", S("block.3.dx=1.0"), None,
+     "{scene}: block.3.dx: no block '3' (blocks: 0 to 0 or a name: gas)"),
+    # a block addressed by its name reaches the block: its dx is then checked
+    ("set-block-by-name", S("block.gas.dx=0.03"), None,
+     "{scene}: block[0].dx: the box [0.0]..[1.0] is not a whole number of spacings dx = 0.03"),
     ("argument-type", ["--t-end", "abc"], None,
      "jaxsph run: argument --t-end: invalid float value: 'abc'"),
 ]
