@@ -15,7 +15,7 @@ once (the sequential side reuses one compiled chunk: mu is traced); times exclud
 compilation.  Second table: one right-hand side, one member / vmapped / the members as
 one flat system (the most batching the pair pass can give on this machine).  --loop:
 compile included, one process, a new ``Simulation`` per member (a Python loop over the
-public API).  --processes: one ``jaxsph sweep`` against one ``jaxsph run`` per member.
+public API; the first compiles, the others reuse its memoised programs).  --processes: one ``jaxsph sweep`` against one ``jaxsph run`` per member.
 """
 import argparse
 import dataclasses
@@ -129,16 +129,19 @@ def rhs_ceiling(dx, members, repeat=5):
 def api_loop(dx, members, t_end):
     """Whole in-process times, compilation included: one ``run_sweep`` against one
     ``Simulation`` per member, as a Python loop over jaxsph's public API runs them
-    (notebook 04's loop); each Simulation compiles its own chunk."""
-    from jaxsph.simulate import Simulation
+    (notebook 04's loop).  The memoised programs are cleared before each side, so the
+    first Simulation compiles and the others reuse its programs (same configuration)."""
+    from jaxsph.simulate import Simulation, clear_caches
     sets = [f"block.0.dx={dx}", f"time.output_every={t_end}"]
     mus = np.linspace(0.005, 0.05, members)
     sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)
-    sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # imports and caches warm
+    sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # imports warm
+    clear_caches()
     t = time.perf_counter()
     sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)
     sweep.run_sweep(sc, {"mu": mus}, keep_frames=False)
     t_sweep = time.perf_counter() - t
+    clear_caches()
     t = time.perf_counter()
     for mu in mus:
         sc = scene.load("cases/taylor_green_2d.toml",
