@@ -131,7 +131,8 @@ def api_loop(dx, members, t_end):
     ``Simulation`` per member, as a Python loop over jaxsph's public API runs them
     (notebook 04's loop).  The memoised programs are cleared before each side, so the
     first Simulation compiles and the others reuse its programs (same configuration)."""
-    from jaxsph.simulate import Simulation, clear_caches
+    from jaxsph.simulate import Simulation
+    clear_caches = sweep.clear_caches
     sets = [f"block.0.dx={dx}", f"time.output_every={t_end}"]
     mus = np.linspace(0.005, 0.05, members)
     sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)

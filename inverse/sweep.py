@@ -19,6 +19,7 @@ member's operations being split over them.
 """
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 from dataclasses import dataclass
@@ -35,7 +36,7 @@ from . import observables
 from .problem import PARAM_NAMES, suggest
 
 __all__ = ["parse_param", "grid", "SUMMARIES", "SweepResult", "run_sweep", "write_hdf5",
-           "summary_table", "split_cpu"]
+           "summary_table", "split_cpu", "clear_caches"]
 
 
 class SweepError(ValueError):
@@ -171,6 +172,57 @@ def _in_batches(fn, size: int, n_batched: int):
     return batched
 
 
+def clear_caches():
+    """Forget the memoised sweep programs and jaxsph's (:func:`jaxsph.simulate.clear_caches`)."""
+    _programs.cache_clear()
+    simulate.clear_caches()
+
+
+@functools.lru_cache(maxsize=16)
+def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: tuple):
+    """(first, frame, sharding) of a sweep, jitted; memoised like jaxsph's own program
+    builders, so a second sweep of the same case and member layout compiles nothing.
+
+    first(params, state, nbrs) -> (carry, nbrs) per member; frame(carry, nbrs, params,
+    step0) -> (carry, nbrs, flags, wall crossings, summaries); sharding: the members'
+    NamedSharding over ``devices`` (None on one device)."""
+    init, _, _ = simulate.make_step(cfg)
+    # members=True: one neighbour rebuild decision for all members per block (under a
+    # plain vmap jax-md's cond turns into a select that rebuilds every block)
+    chunk = simulate.make_chunk(cfg, search, n_blocks, members=True)
+    summ = SUMMARIES[observable]
+
+    def first(p, st, nb):
+        nb1 = search.update(st.x, nb)
+        return init(st, p, nb1.idx), nb1
+
+    def frame(carry, nb, p, step0):
+        carry, nb, f, _ = chunk(carry, nb, p, step0)
+        wall = jax.vmap(lambda s: _wall_crossing(s, cfg))(carry.state)
+        return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, cfg))(carry.state, p)
+
+    # the initial state and list are arguments, not constants: as constants XLA folded
+    # the members' first right-hand side at compile time (3.6 s for 32 Sod members)
+    vfirst = _in_batches(jax.vmap(first, in_axes=(0, None, None)), batch, 1)
+    frame = _in_batches(frame, batch, 3)
+    sh = None
+    if len(devices) > 1:
+        # each device runs its own members (shard_map): the members' pair gathers stay
+        # local (under a plain jit of the sharded vmap, XLA all-gathered every member's
+        # fields for the flat gathers of jaxsph.pairs), and each device decides its own
+        # neighbour rebuilds
+        mesh = Mesh(np.array(devices), ("member",))
+        sh = NamedSharding(mesh, P("member"))
+        m_spec = P("member")
+        # check_vma=False: every value in the chunk is per device (the step counters
+        # too), which the varying-axes check of scan carries cannot see
+        vfirst = jax.shard_map(vfirst, mesh=mesh, in_specs=(m_spec, P(), P()),
+                               out_specs=m_spec, check_vma=False)
+        frame = jax.shard_map(frame, mesh=mesh, in_specs=(m_spec, m_spec, m_spec, P()),
+                              out_specs=m_spec, check_vma=False)
+    return jax.jit(vfirst), jax.jit(frame), sh
+
+
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.5, devices=None, keep_frames: bool = True,
               member_batch: int = 0, log=None) -> SweepResult:
@@ -201,48 +253,15 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     prm_b = type(prm0)(**{**prm_b.__dict__,
                           **{n: jnp.asarray(pad(np.asarray(v)), dtype) for n, v in values.items()}})
     cap = nbrs.idx.shape[-1]
-    init, _, _ = simulate.make_step(cfg)
-    # members=True: one neighbour rebuild decision for all members per block (under a
-    # plain vmap jax-md's cond turns into a select that rebuilds every block)
-    chunk = simulate.make_chunk(cfg, search, sc.steps_per_frame // cfg.rebuild_every,
-                                members=True)
-    summ = SUMMARIES[observable]
-
-    def first(p, st, nb):
-        nb1 = search.update(st.x, nb)
-        return init(st, p, nb1.idx), nb1
-
-    def frame(carry, nb, p, step0):
-        carry, nb, f, _ = chunk(carry, nb, p, step0)
-        wall = jax.vmap(lambda s: _wall_crossing(s, cfg))(carry.state)
-        return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, cfg))(carry.state, p)
-
-    put = lambda tree: tree  # noqa: E731
-    # the initial state and list are arguments, not constants: as constants XLA folded
-    # the members' first right-hand side at compile time (3.6 s for 32 Sod members)
-    vfirst = _in_batches(jax.vmap(first, in_axes=(0, None, None)), batch, 1)
-    frame = _in_batches(frame, batch, 3)
-    if nd > 1:
-        # each device runs its own members (shard_map): the members' pair gathers stay
-        # local (under a plain jit of the sharded vmap, XLA all-gathered every member's
-        # fields for the flat gathers of jaxsph.pairs), and each device decides its own
-        # neighbour rebuilds
-        mesh = Mesh(np.array(devices), ("member",))
-        sh = NamedSharding(mesh, P("member"))
-        put = lambda tree: jax.device_put(tree, sh)  # noqa: E731
-        m_spec = P("member")
-        # check_vma=False: every value in the chunk is per device (the step counters
-        # too), which the varying-axes check of scan carries cannot see
-        vfirst = jax.shard_map(vfirst, mesh=mesh, in_specs=(m_spec, P(), P()),
-                               out_specs=m_spec, check_vma=False)
-        frame = jax.shard_map(frame, mesh=mesh, in_specs=(m_spec, m_spec, m_spec, P()),
-                              out_specs=m_spec, check_vma=False)
+    vfirst, frame, sh = _programs(cfg, search, sc.steps_per_frame // cfg.rebuild_every,
+                                  observable, batch, tuple(devices))
+    put = (lambda tree: tree) if sh is None else (lambda tree: jax.device_put(tree, sh))
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
-        carry, nbb = jax.jit(vfirst)(prm_b, st0, nbrs)
+        carry, nbb = vfirst(prm_b, st0, nbrs)
         # ahead of time, so compile and run times are separate (sharded too)
-        vframe = jax.jit(frame).lower(carry, nbb, prm_b, 0).compile()
+        vframe = frame.lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0
     take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
                       "density": np.asarray(s.rho)}

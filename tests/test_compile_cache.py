@@ -65,3 +65,18 @@ def test_a_grown_neighbour_list_gets_its_own_program(tg):
     assert sim.search is not search
     _, n = _compiles(lambda: _run(tg, 0.02))
     assert n == 0
+
+
+def test_a_second_sweep_of_a_case_compiles_nothing(tg):
+    from inverse import sweep
+    a = sweep.run_sweep(tg, {"mu": np.array([0.01, 0.02, 0.03])}, keep_frames=False)
+    b, n = _compiles(lambda: sweep.run_sweep(tg, {"mu": np.array([0.04, 0.02, 0.05])},
+                                             keep_frames=False))
+    assert n == 0, f"{n} XLA compilation(s) for a sweep whose programs were compiled"
+    # member 1 has the same mu in both sweeps; the others differ (more viscosity, less KE)
+    assert b.summary[1] == a.summary[1]
+    assert b.summary[0] < a.summary[0] and b.summary[2] < a.summary[2]
+    sweep.clear_caches()
+    _, n_fresh = _compiles(lambda: sweep.run_sweep(tg, {"mu": np.array([0.04, 0.02, 0.05])},
+                                                   keep_frames=False))
+    assert n_fresh > 0
