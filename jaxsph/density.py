@@ -4,10 +4,17 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
 ``grad_i W_ij = F_ij x_ij``.  Self contributions m_i W(0, h_i) are included.
 
 * ``summation``:            rho_i = sum_j m_j W_ij                 (Monaghan 1992, eq. 2.7)
-* ``normalised_summation``: rho_i = sum_j m_j W_ij / sum_j (m_j/rho_j) W_ij
-  (Randles & Libersky 1996; Chen et al. 1999).  The notes print m_j/rho_i in the
-  denominator, which would make the ratio equal rho_i identically; rho_j (the density
-  of the previous step) is the published form.
+* ``normalised_summation``: rho_i = sum_j m_j W_ij / sum_j (m_j/rho~_j) W_ij, the summation
+  density rho~ divided by its discrete normalisation sum_j V_j W_ij (a Shepard
+  correction: Randles & Libersky 1996; the Shepard filter of Colagrossi & Landrini 2003,
+  sec. 3.2, applied to rho~), with V_j = m_j/rho~_j from the *current* summation density
+  rho~_j = sum_k m_k W_jk.  In a full support (a uniform lattice) it is rho~; at a free
+  surface it recovers part of the missing support (the 2D hydrostatic tank: 9% mean
+  pressure error against 29% for plain summation).  The notes print m_j/rho_i in the
+  denominator, which makes the ratio rho_i identically.  With rho_j of the previous step
+  (as Liu & Liu 2003, eq. 4.28, is often coded) the ratio is a weighted harmonic mean of
+  the previous densities: a uniform density never changes however the particles move, so
+  a rarefaction keeps rho = 1 (Sod: L1(rho) 0.18 against 0.004) and the tank collapses.
 * ``continuity``:           d rho_i/dt = sum_j m_j v_ij . grad_i W_ij   (Monaghan 1992, 2.10)
 * ``density_diffusion`` (delta-SPH; Molteni & Colagrossi 2009, Comput. Phys. Commun.
   180, eq. 8), added to the continuity equation, delta = ``Params.delta`` (0.1):
@@ -30,18 +37,21 @@ __all__ = ["summation", "normalised_summation", "continuity", "diffusion", "SUMM
            "solve_h_and_density"]
 
 
-def summation(pairs, m, rho_prev, W, w_self, extra=None):
-    """``extra`` = (sum m_j W_ij, sum (m_j/rho_j) W_ij) over ghost images, or None."""
+def summation(pairs, m, W, w_self, images=None):
+    """rho_i = sum_j m_j W_ij (self term included).  ``images(q)``: sum_j q_j W_ij over
+    the ghost images of i's neighbours, or None."""
     rho = pairs.sum(pairs.at_j(m) * W) + m * w_self
-    return rho if extra is None else rho + extra[0]
+    return rho if images is None else rho + images(m)
 
 
-def normalised_summation(pairs, m, rho_prev, W, w_self, extra=None):
-    num = pairs.sum(pairs.at_j(m) * W) + m * w_self
-    den = pairs.sum(pairs.at_j(m / rho_prev) * W) + m / rho_prev * w_self
-    if extra is not None:
-        num, den = num + extra[0], den + extra[1]
-    return num / den
+def normalised_summation(pairs, m, W, w_self, images=None):
+    """rho~_i / sum_j (m_j/rho~_j) W_ij with rho~ the summation density (two pair sums)."""
+    rho_t = summation(pairs, m, W, w_self, images)
+    vol = m / rho_t
+    den = pairs.sum(pairs.at_j(vol) * W) + vol * w_self
+    if images is not None:
+        den = den + images(vol)
+    return rho_t / den
 
 
 SUMMATIONS = {"summation": summation, "normalised_summation": normalised_summation}

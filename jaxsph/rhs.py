@@ -166,11 +166,11 @@ def make_rhs(cfg: Config):
             if cfg.density in density.SUMMATIONS and not cfg.grad_h:
                 zero = jnp.zeros_like(m)
                 w_self = kern.w(zero, h, cfg.dim)
-                extra = None
-                if ghosts:
-                    extra = (sum(g[0].sum(g[0].at_j(m) * g[1]) for g in ghosts),
-                             sum(g[0].sum(g[0].at_j(m / state.rho) * g[1]) for g in ghosts))
-                rho = density.SUMMATIONS[cfg.density](pairs, m, state.rho, w, w_self, extra)
+                images = None
+                if ghosts:  # an image carries its source's field: q_j at the image
+                    images = lambda q: sum(g[0].sum(g[0].at_j(q) * g[1])  # noqa: E731
+                                           for g in ghosts)
+                rho = density.SUMMATIONS[cfg.density](pairs, m, w, w_self, images)
             elif not cfg.grad_h:
                 rho = state.rho
         with jax.named_scope("eos"):

@@ -39,14 +39,14 @@ def _loops(state, prm, cfg):
         hij = sym[cfg.symmetrisation](hp[i], hp[j])
         return float(k.dw_dr(jnp.asarray(r), hij, d))
 
-    rho_prev = rho
     if cfg.density == "summation":
         rho = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j]), i, j) for j in range(n))
                         for i in range(n)])
     elif cfg.density == "normalised_summation":
-        rho = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j]), i, j) for j in range(n))
-                        / sum(m[j] / rho_prev[j] * W(np.linalg.norm(x[i] - x[j]), i, j)
-                              for j in range(n)) for i in range(n)])
+        rho_t = np.array([sum(m[j] * W(np.linalg.norm(x[i] - x[j]), i, j) for j in range(n))
+                          for i in range(n)])
+        rho = np.array([rho_t[i] / sum(m[j] / rho_t[j] * W(np.linalg.norm(x[i] - x[j]), i, j)
+                                       for j in range(n)) for i in range(n)])
     g, c0, rho0, gam = float(prm.gamma), float(prm.c0), float(prm.rho0), float(prm.gamma)
     if cfg.eos == "tait":
         B = c0**2 * rho0 / gam
@@ -176,3 +176,49 @@ def test_grad_h_density_is_self_consistent():
     r = np.linalg.norm(x[:, None] - x[None], axis=-1)
     direct = np.array([np.sum(m * np.asarray(k.w(jnp.asarray(r[i]), h[i], 2))) for i in range(len(m))])
     np.testing.assert_allclose(rho, direct, rtol=1e-10)
+
+
+@pytest.mark.parametrize("spacing", [1.0, 1.25])
+def test_normalised_summation_follows_the_particles(spacing):
+    """On a uniform periodic lattice (a full support everywhere) the normalised density
+    equals the plain sum m sum_j W_ij, i.e. it follows the particle spacing; the density
+    the state carries from the previous step (here 2 rho0) plays no part.  A lagged
+    denominator would return that previous density unchanged: 2 for every spacing."""
+    from jaxsph.state import Config, State
+    n, dx0 = 12, 0.1
+    dx = dx0 * spacing  # the lattice expanded by `spacing` per axis, masses unchanged
+    g = (np.arange(n) + 0.5) * dx
+    x = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    st = State(x=jnp.asarray(x), v=jnp.zeros_like(jnp.asarray(x)),
+               rho=jnp.full(n * n, 2.0), m=jnp.full(n * n, dx0 * dx0),
+               kind=jnp.zeros(n * n, jnp.int32))
+    rho = {}
+    for dens in ("summation", "normalised_summation"):
+        cfg = Config(dim=2, lo=(0.0, 0.0), hi=(n * dx,) * 2, periodic=(True, True), dx=dx0,
+                     h_max=1.3 * dx0, kernel="quintic_spline", effects=("pressure",),
+                     density=dens, eos="tait", dtype="float64", skin=0.0)
+        prm = Params.create(2, jnp.float64, h_factor=1.3, c0=10.0, rho0=1.0)
+        _, aux = make_rhs(cfg)(st, prm, neighbour_idx(st, cfg))
+        rho[dens] = np.asarray(aux.rho)
+    np.testing.assert_allclose(rho["normalised_summation"], rho["summation"], rtol=1e-12)
+    # and the plain sum is the lattice density m/dx^2 to the kernel's lattice error
+    np.testing.assert_allclose(rho["summation"], 1.0 / spacing**2, rtol=2e-2)
+
+
+def test_normalised_summation_on_the_shock_tube():
+    """Sod (490 particles, variable h) with the normalised summation density against the
+    exact Riemann solution at t = 0.2: L1(rho) <= 5e-3 within 0.35 of the diaphragm
+    (measured 3.9e-3; plain summation 2.6e-3 on the same particles; with a lagged
+    denominator the rarefaction kept rho = 1 and L1 was 0.18)."""
+    from jaxsph import exact, scene
+    from jaxsph.simulate import Simulation
+    sets = [f"block.{i}.dx={d}" for i, d in enumerate((0.00125, 0.01, 0.00125, 0.01))]
+    sc = scene.load("cases/sod_shock_tube_1d.toml", sets + ["sph.density=normalised_summation"])
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    s = sim.run()
+    fluid = np.asarray(s.kind) == 0
+    x, r = np.asarray(s.x[:, 0])[fluid], np.asarray(s.rho)[fluid]
+    ex = exact.sample((1.0, 0.0, 1.0), (0.125, 0.0, 0.1), x, 0.2, gamma=1.4)["rho"]
+    near = np.abs(x) < 0.35
+    assert np.mean(np.abs(r - ex)[near]) <= 5e-3

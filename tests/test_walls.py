@@ -106,7 +106,7 @@ def test_adami_velocity_is_twice_the_wall_velocity_minus_the_shepard_mean():
 
 
 @pytest.mark.parametrize("slip", ["no_slip", "free_slip"])
-@pytest.mark.parametrize("density", ["summation", "continuity"])
+@pytest.mark.parametrize("density", ["summation", "normalised_summation", "continuity"])
 def test_ghost_images_equal_explicit_mirror_particles(slip, density):
     """Ghost passes over the neighbour list give the same rates on the fluid as an
     explicit copy of every fluid particle mirrored across the wall (y = 0)."""
