@@ -324,9 +324,12 @@ def _build(raw: dict, file: str) -> Scene:
     newton = sph.get("newton_iterations", int, 2, nonneg=True)
     dx_ref = sph.get("dx", float, None, positive=True) if "dx" in sph.data else None
     sph.finish()
-    if grad_h and (smoothing != "variable" or density == "continuity"):
-        raise SceneError("grad-h terms need smoothing = 'variable' and a summation density",
-                         file=file, key="sph.grad_h")
+    if grad_h and (smoothing != "variable" or density != "summation"):
+        # the grad-h Newton solve is rho_i = sum_j m_j W(r_ij, h_i) itself (Price 2012):
+        # with another density it would silently replace the one asked for
+        raise SceneError("grad-h terms need smoothing = 'variable' and density = "
+                         f"'summation' (they solve h and the plain sum together), not "
+                         f"{smoothing!r} / {density!r}", file=file, key="sph.grad_h")
 
     eff = _Table(raw.get("effects", {}), "effects", file)
     for k in eff.data:

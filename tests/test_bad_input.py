@@ -166,6 +166,10 @@ ROWS = [
      "{scene}: block[0].pressure: gives a negative internal energy (min -2.5)"),
     ("grad-h-constant", S('sph.smoothing="constant"', "sph.grad_h=true"), None,
      "{scene}: sph.grad_h: grad-h terms need smoothing = 'variable'"),
+    ("grad-h-normalised", S('sph.density="normalised_summation"', "sph.grad_h=true"), None,
+     "{scene}: sph.grad_h: grad-h terms need smoothing = 'variable' and density = "
+     "'summation' (they solve h and the plain sum together), not 'variable' / "
+     "'normalised_summation'"),
     # unreadable TOML, with its line
     ("toml-syntax", [], ('name = "tiny"', "name = "),
      "{scene}: not valid TOML: Invalid value (at line 2, column 8)"),
