@@ -15,7 +15,8 @@ once (the sequential side reuses one compiled chunk: mu is traced); times exclud
 compilation.  Second table: one right-hand side, one member / vmapped / the members as
 one flat system (the most batching the pair pass can give on this machine).  --loop:
 compile included, one process, a new ``Simulation`` per member (a Python loop over the
-public API; the first compiles, the others reuse its memoised programs).  --processes: one ``jaxsph sweep`` against one ``jaxsph run`` per member.
+public API; the first compiles, the others reuse its memoised programs).  --processes:
+one ``jaxsph sweep`` against one ``jaxsph run`` per member.
 """
 import argparse
 import dataclasses

@@ -306,8 +306,9 @@ def clear_caches():
 
 @functools.lru_cache(maxsize=64)
 def _diagnostics(cfg: Config, search):
-    """aux(state, params, nbrs): the right-hand side's Aux after a list update, jitted
-    (memoised like :func:`make_chunk`)."""
+    """aux(state, params, nbrs): the right-hand side's Aux after a list update, as one
+    compiled program (run eagerly, the update cost 0.6 to 2 s per output frame), memoised
+    like :func:`make_chunk`; a new search (a grown list) gets its own."""
     rhs = make_rhs(cfg)
     return jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
 
@@ -364,7 +365,7 @@ class Simulation:
         self.search = neighbours.make(cfg, capacity_multiplier=self._cap_mult)
         self.stats = RunStats()
         self.step0, self.t0 = step0, t0
-        self._init_fn, _, self._rhs = make_step(cfg)
+        self._init_fn, _, _ = make_step(cfg)
         n = state.n
         if resume is None:
             nb = self.search.allocate(state.x)
@@ -379,14 +380,6 @@ class Simulation:
         if resume is not None:
             self.carry = carry_from_arrays(self.carry, resume["carry"])
         self._compile()
-        self._make_diag()
-
-    def _make_diag(self):
-        """The output diagnostics (neighbour update + right-hand side) as one compiled
-        program; rebuilt whenever the neighbour search changes.  (Run eagerly, the update
-        cost 0.6 to 2 s per frame and dominated runs with frequent output.)"""
-        self._diag_search = self.search
-        self._diag = _diagnostics(self.cfg, self.search)
 
     def _compile(self):
         t = _time.perf_counter()
@@ -422,10 +415,8 @@ class Simulation:
 
     def aux(self, state):
         """Density (re-summed at the current positions), pressure, h for output."""
-        if self._diag_search is not self.search:
-            self._make_diag()
         with neighbours.quiet():
-            return self._diag(state, self.params, self.nbrs)
+            return _diagnostics(self.cfg, self.search)(state, self.params, self.nbrs)
 
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
