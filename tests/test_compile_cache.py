@@ -57,8 +57,9 @@ def test_a_second_run_of_a_configuration_compiles_nothing(tg):
 
 
 def test_a_grown_neighbour_list_gets_its_own_program(tg):
-    """A run that re-allocates its list (capacity multiplier x1.5) compiles for the new
-    search, and the one after it, back on the original multiplier, compiles nothing."""
+    """A run that re-allocates its list (capacity multiplier x1.5) gets a new search, so
+    programs of its own; the run after it, back on the original multiplier, still finds
+    the original programs and compiles nothing."""
     sim, _, _ = _run(tg, 0.01)
     search = sim.search
     sim._grow(sim.carry.state)
