@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsph import expr
+from jaxsph import dependence, expr
 from jaxsph.exact import sample as riemann_sample
 from jaxsph.scene import SceneError, load as load_scene
 from jaxsph.simulate import CHECKPOINTS
@@ -195,6 +195,11 @@ def loads(text, *, file="<calibration>", base=None, overrides=None) -> Problem:
         theta0[name], bounds[name], tr[name] = float(init), (lo, hi), for_bounds(lo, hi)
         if "perturb" in spec:
             perturb[name] = _perturbation(spec["perturb"], coords, fluid, cfg, st0, file, key)
+
+    unread = dependence.not_read([n for n in theta0 if n in PARAM_NAMES and n not in perturb],
+                                 cfg, st0, prm0, model.nbrs.idx)
+    if unread:  # a zero gradient: the fit could only stall where it starts
+        raise CalibrationError(dependence.explain(unread, cfg), file=file, key="parameters")
 
     def build(theta):
         prm = dataclasses.replace(prm0, **{n: jnp.asarray(v, prm0.alpha.dtype)

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxsph import neighbours, simulate, walls
+from jaxsph import dependence, neighbours, simulate, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE
 
 from . import observables
@@ -241,6 +241,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     nd = len(devices)
     search = neighbours.make(cfg, warn=False)
     nbrs = neighbours.allocate_with_room(search, st0.x, capacity_factor)
+    unread = dependence.not_read(values, cfg, st0, prm0, nbrs.idx)
+    if unread:  # every member would be the same run
+        raise SweepError(f"--param {dependence.explain(unread, cfg)}")
     local = -(-m // nd)  # members per device
     batch = member_batch or member_batch_size(local, int(np.prod(nbrs.idx.shape)),
                                               devices[0].platform)

@@ -107,10 +107,13 @@ BAD = [
      "bounds: lower 2.0 must be below upper 0.5"),
     ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ncsv = "nope.csv"',
      "no such reference file"),
+    # the gamma-law tube never reads c0: its gradient would be zero
+    ('[parameters]\nc0 = { initial = 1.0 }\n[reference]\ntwin = { c0 = 2.0 }',
+     "parameters: c0: not read by this scene's compiled step"),
 ]
 
 
-@pytest.mark.parametrize("body,message", BAD, ids=["name", "bounds", "csv"])
+@pytest.mark.parametrize("body,message", BAD, ids=["name", "bounds", "csv", "unread"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
     f = tmp_path / "c.toml"
     f.write_text(f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'

@@ -79,6 +79,15 @@ def test_grid_parse_and_errors():
         sweep.parse_param("alpha")
 
 
+
+def test_a_parameter_the_scene_does_not_read_is_refused():
+    """Taylor-Green has no artificial viscosity: an alpha sweep would be 32 equal runs."""
+    sc = load(TG, SMALL, t_end=0.02)
+    with pytest.raises(sweep.SweepError, match="alpha: not read by this scene's compiled "
+                                               "step .*physical_viscosity"):
+        sweep.run_sweep(sc, {"mu": np.array([0.01, 0.02]), "alpha": np.array([0.5, 1.0])})
+
+
 def test_wall_crossing_flag():
     import dataclasses
     import jax.numpy as jnp
