@@ -3,9 +3,13 @@
 Members differ only in :class:`jaxsph.state.Params` values (traced), so one compiled
 chunk serves all of them; they share one neighbour-list capacity (allocated from the
 common initial state with room ``capacity_factor``) and each carries its own list.
-Per-member flags (bits of :data:`jaxsph.simulate.FLAGS`: overflow, non-finite, skin)
-plus ``wall_crossing`` (a fluid particle outside the domain on a non-periodic axis)
-are reported, not retried: a flagged member's frames after the flag are untrustworthy.
+A frame in which some member's neighbour list overflows is run again for all members
+with a larger shared capacity (and cell lists with more room), and one in which a
+particle moved more than half the skin within a block is run again with blocks half
+as long, as :class:`jaxsph.simulate.Simulation` does for one run.  Other per-member
+flags (bits of :data:`jaxsph.simulate.FLAGS`: non-finite values, ...) plus
+``wall_crossing`` (a fluid particle outside the domain on a non-periodic axis) are
+reported, not retried: a flagged member's frames after the flag are untrustworthy.
 
 With several devices the member axis is split over a 1D mesh ('member') with
 ``NamedSharding`` (members padded to a multiple of the device count), and each device
@@ -30,7 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxsph import dependence, neighbours, simulate, walls
-from jaxsph.simulate import OVERFLOW, NONFINITE
+from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
 
 from . import observables
 from .problem import PARAM_NAMES, suggest
@@ -107,7 +111,9 @@ class SweepResult:
     devices: int
     run_s: float
     member_batch: int  # members per vmapped batch on each device
-    compile_s: float  # with several devices the first frame's compile is in run_s
+    compile_s: float  # the first frame's programs; a retry's recompilation is in run_s
+    reallocations: int = 0  # frames run again with a larger neighbour capacity
+    rebuild_every: int = 0  # steps per neighbour-list block at the end
 
 
 #: pair slots (particles x neighbour capacity) one vmapped batch of members may hold on
@@ -223,13 +229,42 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
     return jax.jit(vfirst), jax.jit(frame), sh
 
 
+@functools.lru_cache(maxsize=16)
+def _relist_fn(search):
+    """(x (M, N, d), lists (M, ...)) -> every member's list rebuilt from its positions."""
+    return jax.jit(lambda x, nb: jax.lax.map(lambda a: search.rebuild(*a), (x, nb)))
+
+
+def _relist(search, x, cap: int):
+    """Fresh lists for all members (positions ``x``, (M, N, d)) in one shared capacity:
+    at least ``cap`` and 1.5x member 0's occupancy now (a Simulation's rule)."""
+    n = x.shape[1]
+    with neighbours.quiet():
+        tmpl = search.allocate(np.asarray(x[0]))
+        room = neighbours.rounded_capacity(neighbours.occupancy(tmpl, n), n,
+                                           search.cfg.neighbour_format == "dense", 1.5)
+        c = max(cap, room)  # jax-md's own allocation may hold more (its cells' room)
+        tmpl = neighbours.with_capacity(tmpl, c, n)
+        c = min(c, tmpl.idx.shape[-1])
+        tmpl = tmpl.set(idx=tmpl.idx[..., :c], max_occupancy=c)
+        b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (x.shape[0],) + a.shape),
+                                   tmpl)
+        return _relist_fn(search)(jnp.asarray(x), b)
+
+
+#: how many times one sweep may grow its neighbour capacity before it reports overflows
+MAX_REALLOCATIONS = 8
+
+
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
-              capacity_factor: float = 1.5, devices=None, keep_frames: bool = True,
+              capacity_factor: float = 1.25, devices=None, keep_frames: bool = True,
               member_batch: int = 0, log=None) -> SweepResult:
     """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays).
 
-    ``member_batch``: members per vmapped batch on each device (batches run one after
-    another in the same compiled program); 0 picks :func:`member_batch_size`."""
+    ``capacity_factor``: neighbour capacity over the initial occupancy (grown by 1.5x
+    and the frame run again when a member overflows).  ``member_batch``: members per
+    vmapped batch on each device (batches run one after another in the same compiled
+    program); 0 picks :func:`member_batch_size`."""
     import time
     if observable not in SUMMARIES:
         raise SweepError(f"--observable: unknown {observable!r}{suggest(observable, SUMMARIES)}")
@@ -239,7 +274,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     m = len(next(iter(values.values())))
     devices = list(devices if devices is not None else jax.devices())
     nd = len(devices)
-    search = neighbours.make(cfg, warn=False)
+    mult = 1.25  # the cell lists' room per cell, as a Simulation starts with
+    search = neighbours.make(cfg, warn=False, capacity_multiplier=mult)
     nbrs = neighbours.allocate_with_room(search, st0.x, capacity_factor)
     unread = dependence.not_read(values, cfg, st0, prm0, nbrs.idx)
     if unread:  # every member would be the same run
@@ -255,9 +291,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     prm_b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (mp,) + a.shape), prm0)
     prm_b = type(prm0)(**{**prm_b.__dict__,
                           **{n: jnp.asarray(pad(np.asarray(v)), dtype) for n, v in values.items()}})
-    cap = nbrs.idx.shape[-1]
-    vfirst, frame, sh = _programs(cfg, search, sc.steps_per_frame // cfg.rebuild_every,
-                                  observable, batch, tuple(devices))
+    spf = sc.steps_per_frame
+    vfirst, frame, sh = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
+                                  tuple(devices))
     put = (lambda tree: tree) if sh is None else (lambda tree: jax.device_put(tree, sh))
     t0 = time.perf_counter()
     with neighbours.quiet():
@@ -266,6 +302,17 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         # ahead of time, so compile and run times are separate (sharded too)
         vframe = frame.lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0
+    say = log or (lambda msg: None)
+    reallocations = 0
+
+    def rebuilt(cfg_new, mult_new, cap_new):
+        """Search, member lists and compiled frame for a grown list or shorter blocks."""
+        srch = neighbours.make(cfg_new, warn=False, capacity_multiplier=mult_new)
+        nb = put(_relist(srch, carry.state.x, cap_new))
+        _, fr, _ = _programs(cfg_new, srch, spf // cfg_new.rebuild_every, observable,
+                             batch, tuple(devices))
+        with neighbours.quiet():
+            return srch, nb, fr.lower(carry, nb, prm_b, 0).compile()
     take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
                       "density": np.asarray(s.rho)}
     frames = [take(carry.state)] if keep_frames else []
@@ -273,24 +320,49 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     wall = np.zeros(mp, bool)
     summary = None
     t1 = time.perf_counter()
-    with neighbours.quiet():
-        for k in range(sc.n_frames):
-            carry, nbb, f, w, s = vframe(carry, nbb, prm_b, k * sc.steps_per_frame)
-            flags |= np.asarray(f)
-            wall |= np.asarray(w)
-            summary = np.asarray(s)
-            if keep_frames:
-                frames.append(take(carry.state))
-            if log:
-                log(f"sweep: frame {k + 1}/{sc.n_frames}, {int(np.sum(flags[:m] != 0))} "
-                    f"member(s) flagged")
+    k = 0
+    while k < sc.n_frames:
+        with neighbours.quiet():
+            c1, nb1, f, w, s = vframe(carry, nbb, prm_b, k * spf)
+        f = np.asarray(f)
+        cap = nbb.idx.shape[-1]
+        if np.any(f & OVERFLOW) and reallocations < MAX_REALLOCATIONS:
+            # every member's list from the frame's start, 1.5x the capacity and the cells'
+            # room (a cell-list overflow is an overflow too); then the frame again
+            reallocations += 1
+            mult *= 1.5
+            search, nbb, vframe = rebuilt(cfg, mult, int(np.ceil(1.5 * cap)))
+            say(f"sweep: a member's neighbour list overflowed in frame {k + 1} (capacity "
+                f"{cap}); running it again with capacity {nbb.idx.shape[-1]}")
+            continue
+        if np.any(f & SKIN) and cfg.rebuild_every > 1:
+            new_k = max(1, cfg.rebuild_every // 2)
+            while spf % new_k:
+                new_k -= 1
+            say(f"sweep: a particle moved more than skin/2 within a block of "
+                f"{cfg.rebuild_every} steps in frame {k + 1}; rebuilding the neighbour "
+                f"lists every {new_k} steps")
+            cfg = cfg.replace(rebuild_every=new_k)
+            search, nbb, vframe = rebuilt(cfg, mult, cap)
+            continue
+        carry, nbb = c1, nb1
+        flags |= f
+        wall |= np.asarray(w)
+        summary = np.asarray(s)
+        if keep_frames:
+            frames.append(take(carry.state))
+        k += 1
+        say(f"sweep: frame {k}/{sc.n_frames}, {int(np.sum(flags[:m] != 0))} member(s) "
+            f"flagged")
     run_s = time.perf_counter() - t1
     stacked = {k: np.stack([fr[k] for fr in frames], 1)[:m] for k in frames[0]} if frames else {}
     times = np.arange(sc.n_frames + 1) * sc.t_frame
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
-                       summary=summary[:m], observable=observable, capacity=cap, devices=nd,
-                       run_s=run_s, compile_s=compile_s, member_batch=batch)
+                       summary=summary[:m], observable=observable,
+                       capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
+                       compile_s=compile_s, member_batch=batch, reallocations=reallocations,
+                       rebuild_every=cfg.rebuild_every)
 
 
 def member_flags(r: SweepResult, i: int) -> str:
@@ -314,7 +386,8 @@ def summary_table(r: SweepResult) -> str:
 def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool = False):
     """Datasets with a leading member axis: params/<name> (M,), position (M, F+1, N, d),
     velocity, density (M, F+1, N), flags (M,), overflow/nonfinite/wall_crossing (M,),
-    summary/<observable> (M,); time (F+1,)."""
+    summary/<observable> (M,); time (F+1,).  Attributes: the final neighbour capacity,
+    how often it grew (reallocations) and the final rebuild_every."""
     import h5py
     with h5py.File(path, "w" if overwrite else "w-") as f:
         f.attrs["config"] = config_toml
@@ -322,6 +395,8 @@ def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool =
         f.attrs["capacity"] = r.capacity
         f.attrs["devices"] = r.devices
         f.attrs["member_batch"] = r.member_batch
+        f.attrs["reallocations"] = r.reallocations
+        f.attrs["rebuild_every"] = r.rebuild_every
         f["time"] = r.times
         for k, v in r.values.items():
             f[f"params/{k}"] = v

@@ -80,6 +80,47 @@ def test_grid_parse_and_errors():
 
 
 
+
+def _simulation_ke(sc, **values):
+    import dataclasses
+    import jax.numpy as jnp
+    p = dataclasses.replace(sc.params, **{k: jnp.asarray(v, sc.params.alpha.dtype)
+                                          for k, v in values.items()})
+    sim = Simulation(sc.cfg, sc.state, p, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    s = sim.run()
+    fluid = np.asarray(s.kind) == 0
+    return 0.5 * float(np.sum((np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1))[fluid]))
+
+
+def test_an_overflowing_list_grows_and_the_frame_runs_again():
+    """Dam break with no spare neighbour room: a member's list overflows in the second
+    frame; the sweep grows the shared capacity, runs that frame again, and each member
+    ends as its own Simulation (which grows its list the same way) does."""
+    sc = load(os.path.join(ROOT, "cases", "dam_break_2d.toml"),
+              ['scene.dtype="float64"', "time.output_every=0.025"], t_end=0.05)
+    alphas = np.array([0.05, 0.3])
+    msgs = []
+    r = sweep.run_sweep(sc, {"alpha": alphas}, capacity_factor=1.0, log=msgs.append)
+    assert r.reallocations >= 1 and any("overflowed" in m for m in msgs), msgs
+    assert r.flags.tolist() == [0, 0]
+    for i, a in enumerate(alphas):
+        assert r.summary[i] == pytest.approx(_simulation_ke(sc, alpha=a), rel=1e-10)
+
+
+def test_a_particle_past_half_the_skin_halves_the_blocks():
+    """Blocks of 16 steps between neighbour checks are too long for this flow: the
+    sweep halves them (16 -> 8 -> 4) and runs the frame again, as a Simulation does."""
+    sc = load(TG, ["block.0.dx=0.1", 'scene.dtype="float64"', "time.output_every=0.05",
+                   "sph.rebuild_every=24"], t_end=0.1)
+    assert sc.cfg.rebuild_every == 16
+    mus = np.array([0.005, 0.05])
+    r = sweep.run_sweep(sc, {"mu": mus})
+    assert r.rebuild_every < 16 and r.flags.tolist() == [0, 0]
+    for i, mu in enumerate(mus):
+        assert r.summary[i] == pytest.approx(_simulation_ke(sc, mu=mu), rel=1e-10)
+
+
 def test_a_parameter_the_scene_does_not_read_is_refused():
     """Taylor-Green has no artificial viscosity: an alpha sweep would be 32 equal runs."""
     sc = load(TG, SMALL, t_end=0.02)
