@@ -38,6 +38,11 @@ from jaxsph import scene  # noqa: E402
 CASES = {
     "taylor_green": ("cases/taylor_green_2d.toml", [], "mu", (0.005, 0.05)),
     "sod": ("cases/sod_shock_tube_1d.toml", [], "alpha", (0.1, 2.0)),
+    # notebook 07's strong blast: 98 particles (1/10 of the tube's resolution), 400 steps
+    "blast": ("cases/sod_shock_tube_1d.toml",
+              [f"block.{i}.dx={10 * dx}" for i, dx in enumerate((0.000625, 0.005) * 2)]
+              + ["block.0.pressure=1000.0", "block.2.pressure=1000.0",
+                 "sph.rebuild_every=5"], "alpha", (0.5, 3.0)),
 }
 
 
@@ -181,7 +186,8 @@ def main():
     ap.add_argument("--t-end", type=float, default=0.05)
     ap.add_argument("--repeat", type=int, default=3, help="fastest of this many runs")
     ap.add_argument("--sod", action="store_true",
-                    help="also the 1D Sod shock tube (float64, 980 particles), alpha swept "
+                    help="also the 1D strong blast (98 particles, t_end 0.01) and the Sod "
+                         "shock tube (float64, 980 particles), alpha swept "
                          "(run last: it turns on float64)")
     ap.add_argument("--loop", action="store_true",
                     help="also time, in one process and compile included, one sweep against "
@@ -207,9 +213,9 @@ def main():
 
     header()
 
-    def row(case, extra):
+    def row(case, extra, t_end=None):
         n, steps, t_vm, b, t_1, t_all, t_seq, t_one, err = measure(
-            case, extra, a.members, a.t_end, a.repeat)
+            case, extra, a.members, t_end or a.t_end, a.repeat)
         print(f"| {case} | {n} | {steps} | {t_vm:.3f} | {b} | {t_1:.3f} | {t_all:.3f} | "
               f"{t_seq:.3f} | {t_one:.4f} | {t_seq / t_vm:.2f}x | {t_seq / t_1:.2f}x | "
               f"{t_seq / t_all:.2f}x | {err:.1e} |", flush=True)
@@ -251,6 +257,7 @@ def main():
         jax.config.update("jax_enable_x64", True)
         print()
         header()
+        row("blast", [], t_end=0.01)
         row("sod", [])
 
 

@@ -1,6 +1,6 @@
 """``jaxsph calibrate`` and ``jaxsph sweep`` (dispatched from :mod:`jaxsph.cli`).
 
-    jaxsph calibrate CALIB.toml [--iterations N] [--history FILE.json] [--quiet]
+    jaxsph calibrate CALIB.toml [--iterations N] [--history FILE.json] [--set ...] [--quiet]
     jaxsph sweep CASE.toml --param alpha=0.1:2.0:32 [--param beta=...] [--set ...]
                  [--t-end T] [--out FILE.h5] [--observable NAME] [--member-batch B]
                  [--cpu-devices K] [--overwrite] [--quiet]
@@ -26,6 +26,8 @@ def add_parsers(sub):
     c.add_argument("calibration")
     c.add_argument("--iterations", type=int, help="override optimizer.iterations")
     c.add_argument("--history", help="history file (.json or .h5; default [output] history)")
+    c.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="scene override, applied after the file's [case] set")
     c.add_argument("--quiet", action="store_true")
     s = sub.add_parser("sweep", help="run a vmapped batch of parameter values")
     s.add_argument("scene")
@@ -59,7 +61,7 @@ def _calibrate(args) -> int:
     log = _log(args.quiet)
     ov = {"optimizer.iterations": args.iterations} if args.iterations is not None else None
     try:
-        pb = problem.load(args.calibration, ov)
+        pb = problem.load(args.calibration, ov, sets=args.set)
     except (problem.CalibrationError, KeyError) as e:
         return _err(str(e).strip("'\""))
     log(f"jaxsph: calibrate {', '.join(pb.names)} on {pb.model.scene.name}: "

@@ -97,13 +97,15 @@ def read_csv(path, columns=None, file=None, key="reference.csv"):
     return out
 
 
-def load(path, overrides: dict | None = None) -> Problem:
+def load(path, overrides: dict | None = None, sets=()) -> Problem:
+    """The calibration file ``path``; ``overrides`` {'section.key': value} replace its
+    entries, ``sets`` (scene overrides 'SECTION.KEY=VALUE') follow its [case] set."""
     p = Path(path)
     try:
         text = p.read_text()
     except FileNotFoundError:
         raise CalibrationError("no such calibration file", file=str(path)) from None
-    return loads(text, file=str(path), base=p.parent, overrides=overrides)
+    return loads(text, file=str(path), base=p.parent, overrides=overrides, sets=sets)
 
 
 def _get(tbl, key, kind, default=..., *, file, section, positive=False):
@@ -134,7 +136,7 @@ def _grid(spec, dim, file, key):
         spec, np.float64)[:, None]
 
 
-def loads(text, *, file="<calibration>", base=None, overrides=None) -> Problem:
+def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> Problem:
     base = Path(base or ".")
     try:
         raw = tomllib.loads(text)
@@ -152,9 +154,9 @@ def loads(text, *, file="<calibration>", base=None, overrides=None) -> Problem:
     # ---- case
     case = g("case", "file", str)
     case_path = base / case
-    sets = g("case", "set", list, [])
+    file_sets = g("case", "set", list, [])
     try:
-        sc = load_scene(case_path, sets)
+        sc = load_scene(case_path, file_sets + list(sets))
     except SceneError as e:
         raise CalibrationError(f"case: {e}", file=file, key="case.file") from None
     t_end = g("case", "t_end", float, sc.t_end, positive=True)

@@ -101,6 +101,27 @@ def test_losses():
         losses.get("l3")
 
 
+def test_set_overrides_follow_the_files_case_set(tmp_path):
+    """``jaxsph calibrate FILE --set block.0.dx=...`` changes the scene after the file's own
+    [case] set: the left block at half the resolution has half its particles."""
+    f = tmp_path / "c.toml"
+    f.write_text(f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
+                 f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n'
+                 '[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 0.5 }\n'
+                 '[observable]\npoints = { lo = -0.4, hi = 0.4, n = 5 }\n')
+    base = problem.load(f)
+    coarse = problem.load(f, sets=["block.0.dx=0.0125"])
+    def n_left(pb):  # fluid of the left block, (-0.5, 0)
+        x = np.asarray(pb.model.scene.state.x[:, 0])
+        return int(np.sum((x > -0.5) & (x < 0.0)))
+
+    assert n_left(coarse) == n_left(base) // 2 > 0
+    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "calibrate", str(f), "--set",
+                        "block.0.nope=1"], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": ROOT})
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "nope" in r.stderr, r.stderr
+
+
 BAD = [
     ('[parameters]\nalpah = { initial = 1.0 }', "unknown parameter (did you mean 'alpha'?)"),
     ('[parameters]\nalpha = { initial = 1.0, lower = 2.0, upper = 0.5 }',
