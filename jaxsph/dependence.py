@@ -6,9 +6,10 @@ without ``physical_viscosity``, c0 under the ideal-gas EOS, ...  Sweeping or fit
 such a parameter changes nothing (identical members, a zero gradient), which is a
 mistake in the input, not a result.  :func:`params_read` finds them from the traced
 step itself, so it cannot drift from the code: an output depends on an input when a
-chain of equations links them (through calls such as ``jit`` and ``custom_jvp``
-exactly, through a ``scan`` to its fixed point, through other control flow
-conservatively: every output of a ``while`` or ``cond`` on every input).
+chain of equations links them: through calls such as ``jit`` and ``custom_jvp``
+exactly, through ``scan`` and ``while`` loops to their fixed point (a while loop's
+outputs also depend on what its condition reads), through ``cond`` by branch (and on
+the branch index); any other higher-order primitive counts as reading all its inputs.
 """
 from __future__ import annotations
 
@@ -43,7 +44,12 @@ def _deps(jaxpr, in_deps):
             outs = _deps(_open(sub), ins)
         elif name == "scan":
             outs = _scan_deps(eqn, ins)
-        else:  # other control flow and plain primitives: every output on every input
+        elif name == "while":
+            outs = _while_deps(eqn, ins)
+        elif name == "cond":  # operand 0 picks the branch: every output depends on it
+            outs = [ins[0] | reduce(or_, o, 0) for o in zip(
+                *[_deps(_open(b), ins[1:]) for b in eqn.params["branches"]])]
+        else:  # plain primitives (and any other control flow): every output on every input
             outs = [reduce(or_, ins, 0)] * len(eqn.outvars)
         env.update(zip(eqn.outvars, outs))
     return [read(v) for v in jaxpr.outvars]
@@ -60,6 +66,21 @@ def _scan_deps(eqn, ins):
         if grown == carry:
             return outs
         carry = grown
+
+
+def _while_deps(eqn, ins):
+    """A while loop's carry to its fixed point; the trip count depends on what the
+    condition reads, so every output depends on that too."""
+    p = eqn.params
+    nc, nb = p["cond_nconsts"], p["body_nconsts"]
+    cconst, bconst, carry = ins[:nc], ins[nc:nc + nb], ins[nc + nb:]
+    while True:
+        grown = [c | o for c, o in zip(carry, _deps(_open(p["body_jaxpr"]), bconst + carry))]
+        if grown == carry:
+            break
+        carry = grown
+    trips = reduce(or_, _deps(_open(p["cond_jaxpr"]), cconst + carry), 0)
+    return [c | trips for c in carry]
 
 
 def inputs_read(fn, *args) -> list[bool]:

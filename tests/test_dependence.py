@@ -32,6 +32,18 @@ def test_inputs_read_through_calls_and_scan_feedback():
     assert dependence.inputs_read(g, 1.0, 2.0) == [False, True]
 
 
+
+def test_inputs_read_through_while_and_cond():
+    def f(a, b, c, d, e):
+        # the trip count reads d; the body reads a; e is carried but never combined
+        _, x, y = lax.while_loop(lambda k: k[0] < d, lambda k: (k[0] + 1, k[1] * a, k[2]),
+                                 (0.0, b, e))
+        return lax.cond(c > 0, lambda z: z + 1.0, lambda z: 2.0 * z, x)
+
+    assert dependence.inputs_read(f, 1.0, 2.0, 3.0, 3.0, 4.0) == [True, True, True, True,
+                                                                  False]
+
+
 CASES = {"sod_shock_tube_1d": ({"alpha", "beta", "gamma"}, {"c0", "mu", "rho0"}),
          "taylor_green_2d": ({"mu", "c0"}, {"alpha", "beta", "gravity"}),
          "dam_break_2d": ({"alpha", "gravity", "c0"}, {"mu", "shift_A"})}
