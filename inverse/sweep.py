@@ -335,6 +335,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             say(f"sweep: a member's neighbour list overflowed in frame {k + 1} (capacity "
                 f"{cap}); running it again with capacity {nbb.idx.shape[-1]}")
             continue
+        if np.any(f & OVERFLOW) and reallocations == MAX_REALLOCATIONS:
+            say(f"sweep: neighbour lists still overflow after {reallocations} "
+                f"re-allocations (particles clumping?); the members concerned are flagged")
         if np.any(f & SKIN) and cfg.rebuild_every > 1:
             new_k = max(1, cfg.rebuild_every // 2)
             while spf % new_k:
