@@ -335,7 +335,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             say(f"sweep: a member's neighbour list overflowed in frame {k + 1} (capacity "
                 f"{cap}); running it again with capacity {nbb.idx.shape[-1]}")
             continue
-        if np.any(f & OVERFLOW) and reallocations == MAX_REALLOCATIONS:
+        if np.any(f & OVERFLOW) and not np.any(flags & OVERFLOW):  # said once
             say(f"sweep: neighbour lists still overflow after {reallocations} "
                 f"re-allocations (particles clumping?); the members concerned are flagged")
         if np.any(f & SKIN) and cfg.rebuild_every > 1:
