@@ -21,7 +21,7 @@ import numpy as np
 from jaxsph import dependence, expr
 from jaxsph.exact import sample as riemann_sample
 from jaxsph.scene import SceneError, load as load_scene
-from jaxsph.simulate import CHECKPOINTS
+from jaxsph.simulate import CHECKPOINTS, check_h_factor
 from jaxsph.state import Params
 
 from . import losses, observables
@@ -198,6 +198,12 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if "perturb" in spec:
             perturb[name] = _perturbation(spec["perturb"], coords, fluid, cfg, st0, file, key)
 
+    if "h_factor" in theta0 and "h_factor" not in perturb:
+        # constant h: above h_max/dx the run misses pairs (it stops with a guard flag)
+        for label, v in (("initial", theta0["h_factor"]), ("upper", bounds["h_factor"][1])):
+            why = v is not None and check_h_factor(float(v), cfg)
+            if why:
+                raise CalibrationError(f"{label}: {why}", file=file, key="parameters.h_factor")
     unread = dependence.not_read([n for n in theta0 if n in PARAM_NAMES and n not in perturb],
                                  cfg, st0, prm0, model.nbrs.idx)
     if unread:  # a zero gradient: the fit could only stall where it starts

@@ -280,6 +280,10 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     unread = dependence.not_read(values, cfg, st0, prm0, nbrs.idx)
     if unread:  # every member would be the same run
         raise SweepError(f"--param {dependence.explain(unread, cfg)}")
+    if "h_factor" in values:  # with constant h, pairs beyond the cut-off would be missing
+        why = simulate.check_h_factor(float(np.max(values["h_factor"])), cfg)
+        if why:
+            raise SweepError(f"--param {why}")
     local = -(-m // nd)  # members per device
     batch = member_batch or member_batch_size(local, int(np.prod(nbrs.idx.shape)),
                                               devices[0].platform)

@@ -93,6 +93,32 @@ def _state_flags(state: State, cfg: Config):
     return flags
 
 
+def h_factor_limit(cfg: Config):
+    """The largest h_factor the neighbour cut-off allows with constant h (h = h_factor dx
+    <= h_max); None for variable h, where h is capped at h_max per particle and flagged."""
+    return cfg.h_max / cfg.dx if cfg.smoothing == "constant" else None
+
+
+def _param_flags(params: Params, cfg: Config):
+    """H_RANGE when a constant h = h_factor dx is above the h_max the list was built for:
+    pairs between kappa h_max and kappa h would be missing (a sweep or a fit can set it)."""
+    limit = h_factor_limit(cfg)
+    if limit is None:
+        return jnp.zeros((), jnp.uint8)
+    return jnp.where(params.h_factor > limit * (1.0 + 1e-6), H_RANGE, 0).astype(jnp.uint8)
+
+
+def check_h_factor(h_factor, cfg: Config) -> str | None:
+    """Why ``h_factor`` (a number) cannot run with ``cfg``'s neighbour cut-off, or None."""
+    limit = h_factor_limit(cfg)
+    if limit is None or not h_factor > limit * (1.0 + 1e-6):
+        return None
+    return (f"h_factor {h_factor:.6g} gives h = {h_factor * cfg.dx:.6g}, above the "
+            f"h_max {cfg.h_max:.6g} the neighbour cut-off was built for (h_factor <= "
+            f"{limit:.6g}); multiply the scene's sph.h_max_factor by at least "
+            f"{h_factor / limit:.4g}")
+
+
 def _outside_domain(x, kind, cfg: Config):
     """Fluid particles outside the cell list's box (the domain plus one cut-off on
     each free axis), shape (N,)."""
@@ -184,7 +210,7 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
             carry, flags, first_bad, n = cc
             carry = step(carry, nbrs.idx, params)
             moved = jnp.sum(disp(search.shift(carry.state.x), ref) ** 2, axis=-1)
-            f = _state_flags(carry.state, cfg)
+            f = _state_flags(carry.state, cfg) | _param_flags(params, cfg)
             f = f | jnp.where(jnp.any(moved > half_skin2), SKIN, 0).astype(jnp.uint8)
             n = n + 1
             first_bad = jnp.where((f != 0) & (first_bad < 0), n, first_bad)
@@ -354,6 +380,9 @@ class Simulation:
             cfg = cfg.replace(rebuild_every=1)
         self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
         self.cfg, self.params = cfg, params
+        why = check_h_factor(float(params.h_factor), cfg)
+        if why:
+            raise SimulationError(why, quantity="h")
         self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self._cap_mult = 1.25

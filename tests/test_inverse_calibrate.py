@@ -132,13 +132,26 @@ BAD = [
     ('[parameters]\nc0 = { initial = 1.0 }\n[reference]\ntwin = { c0 = 2.0 }',
      "parameters: c0: not read by this scene's compiled step"),
 ]
+#: a constant-h Taylor-Green scene: h_factor above h_max/dx (1.3) would miss pairs
+TG_BAD = [
+    ('[parameters]\nh_factor = { initial = 1.4 }', "parameters.h_factor: initial: "
+     "h_factor 1.4 gives h = 0.14, above the h_max 0.13"),
+    ('[parameters]\nh_factor = { initial = 1.2, lower = 1.0, upper = 1.6 }',
+     "parameters.h_factor: upper: h_factor 1.6"),
+]
 
 
-@pytest.mark.parametrize("body,message", BAD, ids=["name", "bounds", "csv", "unread"])
+@pytest.mark.parametrize("body,message", BAD + TG_BAD,
+                         ids=["name", "bounds", "csv", "unread", "h_initial", "h_upper"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
     f = tmp_path / "c.toml"
-    f.write_text(f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
-                 f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n{body}\n')
+    if "h_factor" in body:
+        case = (f'[case]\nfile = "{ROOT}/cases/taylor_green_2d.toml"\n'
+                'set = ["block.0.dx=0.1"]\nt_end = 0.002\n')
+    else:
+        case = (f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
+                f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n')
+    f.write_text(f'{case}{body}\n')
     r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "calibrate", str(f)],
                        capture_output=True, text=True, cwd=ROOT,
                        env={**os.environ, "PYTHONPATH": ROOT})

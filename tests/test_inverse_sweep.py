@@ -129,6 +129,19 @@ def test_a_parameter_the_scene_does_not_read_is_refused():
         sweep.run_sweep(sc, {"mu": np.array([0.01, 0.02]), "alpha": np.array([0.5, 1.0])})
 
 
+def test_an_h_factor_beyond_the_cut_off_is_refused():
+    """Constant h: the cut-off holds h_factor <= 1.3 for this scene (h_max_factor 1); 1.5
+    would miss pairs, so the sweep stops before it runs, and says what to raise."""
+    sc = load(TG, SMALL, t_end=0.02)
+    with pytest.raises(sweep.SweepError, match=r"h_factor 1.5 .*h_factor <= 1.3.*h_max_factor"):
+        sweep.run_sweep(sc, {"h_factor": np.array([1.2, 1.5])})
+    # room up to 1.56 (at dx = 0.05: the periodic box must hold twice the larger support)
+    sc = load(TG, ["block.0.dx=0.05", "time.output_every=0.01", "sph.h_max_factor=1.2"],
+              t_end=0.01)
+    r = sweep.run_sweep(sc, {"h_factor": np.array([1.2, 1.5])}, keep_frames=False)
+    assert r.flags.tolist() == [0, 0]
+
+
 def test_wall_crossing_flag():
     import dataclasses
     import jax.numpy as jnp

@@ -85,3 +85,31 @@ def test_particle_leaving_the_domain_stops_the_run():
     assert err.time == pytest.approx(t_exit, abs=2 * sc.dt)
     assert len(err.particles) == 10  # the bottom row, all at once
     assert "#0 at [" in str(err)
+
+
+def test_constant_h_above_the_cut_offs_h_max_is_refused_or_flagged():
+    """With constant h the neighbour cut-off is built for h_max = h_max_factor * h; a
+    larger h_factor set afterwards (a sweep, a fit, the Python API) would silently miss
+    the pairs between kappa h_max and kappa h.  A Simulation refuses it up front; inside a
+    compiled rollout (where h_factor is traced) every step raises H_RANGE."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from inverse.model import make_model
+    from jaxsph.scene import load
+    from jaxsph.simulate import H_RANGE, h_factor_limit
+
+    sc = load(os.path.join(ROOT, "cases", "taylor_green_2d.toml"), ["block.0.dx=0.1"])
+    limit = h_factor_limit(sc.cfg)
+    assert limit == pytest.approx(float(sc.params.h_factor))  # h_max_factor 1 by default
+    over = dataclasses.replace(sc.params, h_factor=jnp.asarray(1.1 * limit, jnp.float32))
+    with pytest.raises(SimulationError, match="h_max_factor"):
+        Simulation(sc.cfg, sc.state, over, t_frame=sc.t_frame, n_frames=1,
+                   steps_per_frame=sc.steps_per_frame)
+    model = make_model(sc, t_end=0.01, n_frames=1, checkpoint="none")
+    _, flags = model.run(model.scene.state, dataclasses.replace(model.scene.params,
+                                                                h_factor=over.h_factor))
+    assert int(flags) & H_RANGE
+    _, flags = model.run(model.scene.state, model.scene.params)  # at the limit: clean
+    assert int(flags) == 0
