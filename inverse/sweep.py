@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxsph import dependence, neighbours, simulate, walls
+from jaxsph import dependence, neighbours, simulate, timestep, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
 
 from . import observables
@@ -114,6 +114,20 @@ class SweepResult:
     compile_s: float  # the first frame's programs; a retry's recompilation is in run_s
     reallocations: int = 0  # frames run again with a larger neighbour capacity
     rebuild_every: int = 0  # steps per neighbour-list block at the end
+    #: (M,) the largest dt / (the member's own time-step limit) over its frames: members
+    #: share the scene's dt, which a member with more viscosity or sound speed can exceed
+    dt_ratio: np.ndarray = None
+
+
+def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
+    """dt over each member's smallest time-step limit (:func:`jaxsph.timestep.limits`)
+    at the end of a frame, for the first ``m`` members."""
+    host = jax.tree_util.tree_map(np.asarray, (carry.state, carry.rates, carry.aux, prm_b))
+    out = np.empty(m)
+    for i in range(m):
+        st, rates, aux, p = jax.tree_util.tree_map(lambda a: a[i], host)
+        out[i] = dt / min(timestep.limits(st, p, rates, aux, cfg).values())
+    return out
 
 
 #: pair slots (particles x neighbour capacity) one vmapped batch of members may hold on
@@ -320,6 +334,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
                       "density": np.asarray(s.rho)}
     frames = [take(carry.state)] if keep_frames else []
+    dt = float(prm0.dt)
+    dt_ratio = _dt_ratios(carry, prm_b, dt, m, cfg)
     flags = np.zeros(mp, np.uint8)
     wall = np.zeros(mp, bool)
     summary = None
@@ -354,6 +370,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             continue
         carry, nbb = c1, nb1
         flags |= f
+        dt_ratio = np.maximum(dt_ratio, _dt_ratios(carry, prm_b, dt, m, cfg))
         wall |= np.asarray(w)
         summary = np.asarray(s)
         if keep_frames:
@@ -369,13 +386,19 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
                        summary=summary[:m], observable=observable,
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
-                       rebuild_every=cfg.rebuild_every)
+                       rebuild_every=cfg.rebuild_every, dt_ratio=dt_ratio)
+
+
+#: a member whose dt / limit exceeds this is reported (as a Simulation with check_dt)
+DT_TOLERANCE = 1e-6
 
 
 def member_flags(r: SweepResult, i: int) -> str:
     parts = [simulate.describe_flags(int(r.flags[i]))] if r.flags[i] else []
     if r.wall_crossing[i]:
         parts.append("wall crossing")
+    if r.dt_ratio is not None and r.dt_ratio[i] > 1 + DT_TOLERANCE:
+        parts.append(f"dt {r.dt_ratio[i]:.2f}x its time-step limit")
     return ", ".join(parts) or "ok"
 
 
@@ -393,7 +416,8 @@ def summary_table(r: SweepResult) -> str:
 def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool = False):
     """Datasets with a leading member axis: params/<name> (M,), position (M, F+1, N, d),
     velocity, density (M, F+1, N), flags (M,), overflow/nonfinite/wall_crossing (M,),
-    summary/<observable> (M,); time (F+1,).  Attributes: the final neighbour capacity,
+    summary/<observable> (M,), dt_ratio (M,): the largest dt / time-step limit; time
+    (F+1,).  Attributes: the final neighbour capacity,
     how often it grew (reallocations) and the final rebuild_every."""
     import h5py
     with h5py.File(path, "w" if overwrite else "w-") as f:
@@ -413,4 +437,6 @@ def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool =
         f["overflow"] = (r.flags & OVERFLOW) != 0
         f["nonfinite"] = (r.flags & NONFINITE) != 0
         f["wall_crossing"] = r.wall_crossing
+        if r.dt_ratio is not None:
+            f["dt_ratio"] = r.dt_ratio
         f[f"summary/{r.observable}"] = r.summary

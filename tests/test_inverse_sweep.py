@@ -142,6 +142,32 @@ def test_an_h_factor_beyond_the_cut_off_is_refused():
     assert r.flags.tolist() == [0, 0]
 
 
+def test_members_report_dt_against_their_own_time_step_limit():
+    """Members share the scene's dt (set for alpha 1, beta 2); one with alpha 6, beta 20
+    runs above its own viscous limit (1.5x) and says so.  The ratio is the one a Simulation with
+    check_dt measures for that member (max over frames, here also the initial state)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxsph import timestep
+    tiny = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "block.3.dx=0.05",
+            "time.output_every=0.01"]
+    sc = load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"), tiny, t_end=0.02)
+    r = sweep.run_sweep(sc, {"alpha": np.array([1.0, 6.0]), "beta": np.array([2.0, 20.0])})
+    assert r.dt_ratio[0] <= 1.0 < r.dt_ratio[1]
+    assert "time-step limit" in sweep.member_flags(r, 1) and sweep.member_flags(r, 0) == "ok"
+    p = dataclasses.replace(sc.params, alpha=jnp.asarray(6.0), beta=jnp.asarray(20.0))
+    sim = Simulation(sc.cfg, sc.state, p, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, check_dt=True, dt_tolerance=10.0,
+                     log=lambda m: None)
+    c = sim.carry
+    first = float(sc.params.dt) / min(timestep.limits(c.state, p, c.rates, c.aux,
+                                                      sc.cfg).values())
+    sim.run()
+    assert r.dt_ratio[1] == pytest.approx(max(first, sim.stats.max_dt_ratio), rel=1e-9)
+
+
 def test_wall_crossing_flag():
     import dataclasses
     import jax.numpy as jnp
