@@ -359,9 +359,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             say(f"sweep: neighbour lists still overflow after {reallocations} "
                 f"re-allocations (particles clumping?); the members concerned are flagged")
         if np.any(f & SKIN) and cfg.rebuild_every > 1:
-            new_k = max(1, cfg.rebuild_every // 2)
-            while spf % new_k:
-                new_k -= 1
+            new_k = simulate.shorter_blocks(cfg.rebuild_every, spf)
             say(f"sweep: a particle moved more than skin/2 within a block of "
                 f"{cfg.rebuild_every} steps in frame {k + 1}; rebuilding the neighbour "
                 f"lists every {new_k} steps")

@@ -119,6 +119,14 @@ def check_h_factor(h_factor, cfg: Config) -> str | None:
             f"{h_factor / limit:.4g}")
 
 
+def shorter_blocks(k: int, steps_per_frame: int) -> int:
+    """The block length after a skin event: about half of ``k``, dividing a frame."""
+    new_k = max(1, k // 2)
+    while steps_per_frame % new_k:
+        new_k -= 1
+    return new_k
+
+
 def _outside_domain(x, kind, cfg: Config):
     """Fluid particles outside the cell list's box (the domain plus one cut-off on
     each free axis), shape (N,)."""
@@ -466,9 +474,7 @@ class Simulation:
                 if k == 1:
                     raise SimulationError("particles move more than half the skin in one "
                                           "step: raise the skin or lower dt", step=step)
-                new_k = max(1, k // 2)
-                while self.spf % new_k:
-                    new_k -= 1
+                new_k = shorter_blocks(k, self.spf)
                 self.log(f"jaxsph: a particle moved more than skin/2 within a block of {k} "
                          f"steps; rebuilding the neighbour list every {new_k} steps")
                 self.cfg = self.cfg.replace(rebuild_every=new_k)
