@@ -22,7 +22,7 @@ from jaxsph import dependence, expr
 from jaxsph.exact import sample as riemann_sample
 from jaxsph.scene import SceneError, load as load_scene
 from jaxsph.simulate import CHECKPOINTS, check_h_factor
-from jaxsph.state import Params
+from jaxsph.state import PARAM_DOMAINS, Params, domain_error
 
 from . import losses, observables
 from .calibrate import OPTIMIZERS
@@ -191,6 +191,20 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if lo is not None and hi is not None and not hi > lo:
             raise CalibrationError(f"bounds: lower {lo} must be below upper {hi}",
                                    file=file, key=key)
+        if name in PARAM_DOMAINS and "perturb" not in spec:  # fit where the model is physical
+            if lo is not None and lo < 0:
+                raise CalibrationError(f"lower: {name} must be >= 0 (as in a scene file), "
+                                       f"so its lower bound too, got {lo:g}", file=file, key=key)
+            for b, bn in ((hi, "upper"), (init, "initial")):
+                why = b is not None and b != float("inf") and domain_error(name, b)
+                if why:
+                    raise CalibrationError(f"{bn}: {why}", file=file, key=key)
+            if lo is None:  # positivity: theta = softplus(z) > 0 (or upper - (...))
+                if init <= 0:
+                    raise CalibrationError(f"initial value {init:g} is on {name}'s limit 0, "
+                                           "where a fit that keeps it positive cannot start",
+                                           file=file, key=key)
+                lo = 0.0
         if (lo is not None and init <= lo) or (hi is not None and init >= hi):
             raise CalibrationError(f"initial value {init} is not strictly inside the bounds "
                                    f"[{lo}, {hi}]", file=file, key=key)

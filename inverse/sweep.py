@@ -35,6 +35,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxsph import dependence, neighbours, simulate, timestep, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
+from jaxsph.state import domain_error
 
 from . import observables
 from .problem import PARAM_NAMES, suggest
@@ -286,6 +287,10 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         raise SweepError(f"--member-batch must be >= 0 (0: automatic), not {member_batch}")
     cfg, st0, prm0 = sc.cfg, sc.state, sc.params
     m = len(next(iter(values.values())))
+    for name, v in values.items():  # the rules a scene file's keys follow
+        why = domain_error(name, v)
+        if why:
+            raise SweepError(f"--param {why}, which no scene file would accept")
     devices = list(devices if devices is not None else jax.devices())
     nd = len(devices)
     mult = 1.25  # the cell lists' room per cell, as a Simulation starts with

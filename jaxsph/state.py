@@ -13,8 +13,10 @@ from typing import Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["State", "Params", "Config", "FLUID", "WALL", "replace"]
+__all__ = ["State", "Params", "Config", "FLUID", "WALL", "replace", "PARAM_DOMAINS",
+           "domain_error"]
 
 #: ``State.kind`` codes.  0 is fluid; k >= 1 is a wall particle of ``Config.walls[k-1]``
 #: (fixed in space; its velocity is the wall's prescribed velocity).
@@ -109,6 +111,31 @@ class Params:
             raise TypeError(f"unknown parameters {sorted(unknown)}; known: {sorted(defaults)}")
         defaults.update(values)
         return cls(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
+
+
+#: Where each model constant is physical, as a scene file holds it ('positive': > 0,
+#: 'nonneg': >= 0; the scene parser applies the same rules to the keys that set them).
+#: Sweeps refuse members outside it and calibrations fit inside it: a negative alpha is
+#: anti-dissipation, a negative c0 or h no model at all.  gravity and dt are not listed.
+PARAM_DOMAINS = {
+    "h_factor": "positive", "alpha": "nonneg", "beta": "nonneg", "phi_factor": "positive",
+    "c0": "positive", "rho0": "positive", "gamma": "positive", "mu": "positive",
+    "gas_rt_m": "positive", "wall_D": "positive", "wall_r0": "positive",
+    "shift_A": "positive", "delta": "positive", "p_background": "nonneg",
+}
+
+
+def domain_error(name: str, value) -> Optional[str]:
+    """Why ``value`` (a number or array) is outside ``name``'s :data:`PARAM_DOMAINS`, or
+    None where it is inside (or ``name`` has no domain)."""
+    dom = PARAM_DOMAINS.get(name)
+    v = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(v)):
+        return f"{name} must be finite, got {v[~np.isfinite(v)].flat[0]}"
+    bad = v[~(v > 0)] if dom == "positive" else v[v < 0] if dom == "nonneg" else v[:0]
+    if bad.size:
+        return f"{name} must be {'positive' if dom == 'positive' else '>= 0'}, got {bad.flat[0]:g}"
+    return None
 
 
 @dataclass(frozen=True)

@@ -122,6 +122,26 @@ def test_set_overrides_follow_the_files_case_set(tmp_path):
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "nope" in r.stderr, r.stderr
 
 
+def test_a_constant_fitted_without_bounds_stays_where_the_model_is_physical(tmp_path):
+    """alpha with no bounds is fitted as alpha = softplus(z) (> 0, a scene file's rule):
+    however far the optimiser steps z, alpha is not negative (anti-dissipation).  With an
+    upper bound alone, the interval is (0, upper)."""
+    f = tmp_path / "c.toml"
+    f.write_text(f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
+                 f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n'
+                 '[parameters]\nalpha = { initial = 1.0 }\nbeta = { initial = 2.0, upper = 3.0 }\n'
+                 '[reference]\ntwin = { alpha = 0.5, beta = 1.0 }\n'
+                 '[observable]\npoints = { lo = -0.4, hi = 0.4, n = 5 }\n')
+    pb = problem.load(f)
+    for name, hi in (("alpha", None), ("beta", 3.0)):
+        tr = pb.transforms[name]
+        assert pb.bounds[name] == (0.0, hi)
+        assert float(tr.forward(tr.inverse(pb.theta0[name]))) == pytest.approx(pb.theta0[name])
+        for z in (-30.0, -5.0, 0.0, 30.0):
+            theta = float(tr.forward(z))
+            assert theta > 0.0 and (hi is None or theta < hi)
+
+
 BAD = [
     ('[parameters]\nalpah = { initial = 1.0 }', "unknown parameter (did you mean 'alpha'?)"),
     ('[parameters]\nalpha = { initial = 1.0, lower = 2.0, upper = 0.5 }',
@@ -131,6 +151,11 @@ BAD = [
     # the gamma-law tube never reads c0: its gradient would be zero
     ('[parameters]\nc0 = { initial = 1.0 }\n[reference]\ntwin = { c0 = 2.0 }',
      "parameters: c0: not read by this scene's compiled step"),
+    # outside the values a scene file accepts (jaxsph.state.PARAM_DOMAINS)
+    ('[parameters]\nalpha = { initial = 1.0, lower = -1.0 }',
+     "parameters.alpha: lower: alpha must be >= 0 (as in a scene file)"),
+    ('[parameters]\nbeta = { initial = -0.5 }', "parameters.beta: initial: beta must be >= 0"),
+    ('[parameters]\nbeta = { initial = 0.0 }', "initial value 0 is on beta's limit 0"),
 ]
 #: a constant-h Taylor-Green scene: h_factor above h_max/dx (1.3) would miss pairs
 TG_BAD = [
@@ -142,7 +167,8 @@ TG_BAD = [
 
 
 @pytest.mark.parametrize("body,message", BAD + TG_BAD,
-                         ids=["name", "bounds", "csv", "unread", "h_initial", "h_upper"])
+                         ids=["name", "bounds", "csv", "unread", "negative_lower",
+                              "negative_initial", "initial_on_limit", "h_initial", "h_upper"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
     f = tmp_path / "c.toml"
     if "h_factor" in body:

@@ -142,6 +142,31 @@ def test_an_h_factor_beyond_the_cut_off_is_refused():
     assert r.flags.tolist() == [0, 0]
 
 
+SOD = os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml")
+
+
+@pytest.mark.parametrize("case,key,name,bad", [
+    (SOD, "effects.artificial_viscosity.alpha", "alpha", -1.0),
+    (SOD, "effects.artificial_viscosity.beta", "beta", -0.5),
+    (SOD, "sph.h_factor", "h_factor", 0.0),
+    (SOD, "eos.gamma", "gamma", 0.0),
+    (TG, "eos.c0", "c0", -10.0),
+    (TG, "effects.physical_viscosity.mu", "mu", 0.0),
+    (TG, "eos.p_background", "p_background", -1.0),
+], ids=["alpha", "beta", "h_factor", "gamma", "c0", "mu", "p_background"])
+def test_a_member_value_no_scene_file_accepts_is_refused(case, key, name, bad):
+    """A scene file refuses alpha = -1 (anti-dissipation), c0 = -10, mu = 0, ...; a sweep
+    member with that value is refused the same way, before anything runs, instead of
+    running a model that is not one (jaxsph.state.PARAM_DOMAINS)."""
+    from jaxsph.scene import SceneError
+    with pytest.raises(SceneError, match=f"{key}: must be"):
+        load(case, [f"{key}={bad}"])
+    sc = load(case, SMALL[:1] if case == TG else [], t_end=1e-3)
+    good = float(np.asarray(getattr(sc.params, name)))
+    with pytest.raises(sweep.SweepError, match=f"--param {name} must be .*got {bad:g}"):
+        sweep.run_sweep(sc, {name: np.array([good, bad])}, keep_frames=False)
+
+
 def test_members_report_dt_against_their_own_time_step_limit():
     """Members share the scene's dt (set for alpha 1, beta 2); one with alpha 6, beta 20
     runs above its own viscous limit (1.5x) and says so.  The ratio is the one a Simulation with
