@@ -472,8 +472,7 @@ class Simulation:
             if flags & SKIN:
                 k = self.cfg.rebuild_every
                 if k == 1:
-                    raise SimulationError("particles move more than half the skin in one "
-                                          "step: raise the skin or lower dt", step=step)
+                    self._fail_skin(step, int(first_bad), dt)
                 new_k = shorter_blocks(k, self.spf)
                 self.log(f"jaxsph: a particle moved more than skin/2 within a block of {k} "
                          f"steps; rebuilding the neighbour list every {new_k} steps")
@@ -571,6 +570,29 @@ class Simulation:
             chunk = jax.jit(make_chunk(self.cfg.replace(rebuild_every=r + 1), self.search, 1))
             carry, _, _, _ = chunk(carry, nbrs, self.params, step + b * k)
         return carry.state
+
+    def _fail_skin(self, step, first_bad, dt):
+        """Blocks of one step and still a particle past skin/2: say which one, where, how
+        far it moved in the failing step and how fast it goes."""
+        first_bad = max(first_bad, step + 1)
+        after = self._replay(step, first_bad)
+        before = self.carry.state if first_bad - 1 <= step else self._replay(step, first_bad - 1)
+        d = displacement_fn(self.cfg)(after.x, before.x)
+        moved = np.linalg.norm(np.asarray(d), axis=-1)
+        moved[np.asarray(after.kind) != 0] = 0.0
+        i = int(np.argmax(moved))
+        speed = float(np.linalg.norm(np.asarray(after.v)[i]))
+        t = self.t0 + (first_bad - self.step0) * dt
+        pos = np.array2string(np.asarray(after.x)[i], precision=4)
+        raise SimulationError(
+            f"run stopped at step {first_bad} (t = {t:.6g}): particle #{i} at {pos} moved "
+            f"{moved[i]:.4g} in one step (|v| = {speed:.4g}, dt = {dt:.4g}), past half the "
+            f"skin from where its neighbour list was built. With the list checked every "
+            f"step (rebuilt past skin/4), a particle may move skin/4 = "
+            f"{0.25 * self.cfg.skin:.4g} per step: raise sph.skin (x h_max; here above "
+            f"{4 * moved[i] / self.cfg.h_max:.3g}) or lower dt. The last good frame is in "
+            "the output.",
+            step=first_bad, time=t, quantity="skin", particles=(i,))
 
     def _bad_particles(self, state, flags):
         bad = np.zeros(state.n, bool)

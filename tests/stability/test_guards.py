@@ -1,5 +1,6 @@
 """Run-time guards that stop a run with the step, time, quantity and particles: the
-density range and a particle leaving the domain (:mod:`jaxsph.simulate`)."""
+density range, a particle leaving the domain, a constant h above the cut-off's h_max and
+a particle too fast for the neighbour list's skin (:mod:`jaxsph.simulate`)."""
 import math
 import os
 
@@ -113,3 +114,34 @@ def test_constant_h_above_the_cut_offs_h_max_is_refused_or_flagged():
     assert int(flags) & H_RANGE
     _, flags = model.run(model.scene.state, model.scene.params)  # at the limit: clean
     assert int(flags) == 0
+
+
+def test_a_particle_too_fast_for_the_skin_is_named():
+    """Liu & Liu's tube with the default skin (0.3 h_max) instead of its own 0.5, at
+    dt = 0.9x the initial limit.  With blocks of one step the list is rebuilt past skin/4,
+    so a particle may move skin/4 per step; one behind the shock moves more, and the run
+    stops with the step, the time and that particle.  Checked independently: the failing
+    step is recomputed from the state before it with a skin so wide that nothing trips,
+    and the named particle is the one that moves most in it, by more than skin/4."""
+    liu = os.path.join(ROOT, "cases", "sod_liu_liu_1d.toml")
+    sets = ["time.cfl=0.9", "sph.skin=0.3"]
+    with pytest.raises(SimulationError) as e:
+        run_case(liu, sets)
+    err = e.value
+    assert err.quantity == "skin" and len(err.particles) == 1 and err.step > 1
+    assert f"particle #{err.particles[0]} " in str(err) and "raise sph.skin" in str(err)
+    from jaxsph.scene import load
+    full = load(liu, sets)
+    dt = full.t_frame / full.steps_per_frame
+    assert err.time == pytest.approx(err.step * dt)
+    t_before = (err.step - 1) * dt  # run to the state before the failing step
+    sc, sim, frames = run_case(liu, sets + [f"time.t_end={t_before}",
+                                            f"time.output_every={t_before}"])
+    assert sc.steps_per_frame == err.step - 1 and sc.t_frame / sc.steps_per_frame == pytest.approx(dt)
+    before = frames[-1][1]
+    wide = Simulation(sc.cfg.replace(skin=sc.cfg.h_max), before, sc.params, t_frame=dt,
+                      n_frames=1, steps_per_frame=1, log=lambda m: None)
+    after = wide.run()
+    moved = np.abs(np.asarray(after.x - before.x)[:, 0]) * (np.asarray(after.kind) == 0)
+    assert int(np.argmax(moved)) == err.particles[0]
+    assert moved.max() > 0.25 * sc.cfg.skin
