@@ -45,7 +45,9 @@ def case_path(name):
 
 
 def run(scene, record=None):
-    """Run a Scene; returns (frames [(t, state-as-numpy, aux-as-numpy)], wall_s, error)."""
+    """Run a Scene as ``jaxsph run`` does (the time step re-checked against the current
+    flow after every frame unless the scene allows it above the limit); returns (frames
+    [(t, state-as-numpy, aux-as-numpy)], wall_s, error)."""
     frames = []
 
     def writer(s, aux, t, step):
@@ -55,7 +57,7 @@ def run(scene, record=None):
 
     sim = Simulation(scene.cfg, scene.state, scene.params, t_frame=scene.t_frame,
                      n_frames=scene.n_frames, steps_per_frame=scene.steps_per_frame,
-                     log=lambda m: None)
+                     log=lambda m: None, check_dt=not scene.allow_dt_above_limit)
     t0 = time.perf_counter()
     err = None
     try:
@@ -231,8 +233,10 @@ def _tg(name, path, checks, t_end, out, every):
 
 
 def taylor_green(quick, out):
-    return _tg("taylor_green", case_path("taylor_green_2d.toml"), [(0.1, 0.01)], 0.1 if
-               quick else 1.0, out, 0.02 if quick else 0.05)
+    # to t = 0.1, where the case is accurate: without shifting the lattice squeezes, and by
+    # t = 0.2 the sound speed has risen past the time-step limit (see the case file)
+    return _tg("taylor_green", case_path("taylor_green_2d.toml"), [(0.1, 0.01)], 0.1, out,
+               0.02 if quick else 0.01)
 
 
 def taylor_green_shifting(quick, out):
