@@ -5,7 +5,7 @@ full report, shorter); a row with a tolerance must pass.  The tolerances are the
 issue's targets, not fitted to the results:
 
 * Sod (900 particles, h = 2 m/rho): L1(rho) <= 1.5e-3 (measured 1.33e-3).
-* Sod, Liu & Liu set-up (400 particles): L1(rho) <= 0.011 (measured 1.06e-2).
+* Sod, Liu & Liu set-up (400 particles): L1(rho) <= 0.011 (measured 1.07e-2).
 * Poiseuille and Couette, 40 across, Adami walls: max error <= 1% of the peak velocity
   at t = 0.0225, 0.045, 0.1125, 0.225 s.
 * Taylor-Green: u_max within 1% up to t = 0.1 without regularisation; within 5% at
