@@ -105,6 +105,7 @@ def _sweep(args) -> int:
     try:
         sweep.split_cpu(args.cpu_devices)  # before the scene makes any JAX array
         values = sweep.grid([sweep.parse_param(p) for p in args.param])
+        sweep.check_values(values)
         sc = load(args.scene, args.set, t_end=args.t_end)
     except (SceneError, sweep.SweepError) as e:
         return _err(str(e))

@@ -40,8 +40,8 @@ from jaxsph.state import domain_error
 from . import observables
 from .problem import PARAM_NAMES, suggest
 
-__all__ = ["parse_param", "grid", "SUMMARIES", "SweepResult", "run_sweep", "write_hdf5",
-           "summary_table", "split_cpu", "clear_caches"]
+__all__ = ["parse_param", "grid", "SUMMARIES", "SweepResult", "run_sweep", "check_values",
+           "write_hdf5", "summary_table", "split_cpu", "clear_caches"]
 
 
 class SweepError(ValueError):
@@ -271,6 +271,15 @@ def _relist(search, x, cap: int):
 MAX_REALLOCATIONS = 8
 
 
+def check_values(values: dict) -> None:
+    """SweepError if a member's value is outside where its parameter is physical (the
+    rules a scene file's keys follow, :data:`jaxsph.state.PARAM_DOMAINS`)."""
+    for name, v in values.items():
+        why = domain_error(name, v)
+        if why:
+            raise SweepError(f"--param {why}, which no scene file would accept")
+
+
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.25, devices=None, keep_frames: bool = True,
               member_batch: int = 0, log=None) -> SweepResult:
@@ -287,10 +296,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         raise SweepError(f"--member-batch must be >= 0 (0: automatic), not {member_batch}")
     cfg, st0, prm0 = sc.cfg, sc.state, sc.params
     m = len(next(iter(values.values())))
-    for name, v in values.items():  # the rules a scene file's keys follow
-        why = domain_error(name, v)
-        if why:
-            raise SweepError(f"--param {why}, which no scene file would accept")
+    check_values(values)
     devices = list(devices if devices is not None else jax.devices())
     nd = len(devices)
     mult = 1.25  # the cell lists' room per cell, as a Simulation starts with

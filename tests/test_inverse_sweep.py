@@ -165,6 +165,13 @@ def test_a_member_value_no_scene_file_accepts_is_refused(case, key, name, bad):
     good = float(np.asarray(getattr(sc.params, name)))
     with pytest.raises(sweep.SweepError, match=f"--param {name} must be .*got {bad:g}"):
         sweep.run_sweep(sc, {name: np.array([good, bad])}, keep_frames=False)
+    if name == "alpha":  # the command line says so before it announces the sweep
+        r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", case, "--param",
+                            f"alpha={good},{bad}", "--out", os.devnull], capture_output=True,
+                           text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
+        assert r.returncode == 2 and r.stderr.splitlines() == [
+            f"jaxsph: error: --param alpha must be >= 0, got {bad:g}, which no scene file "
+            "would accept"], r.stderr
 
 
 def test_members_report_dt_against_their_own_time_step_limit():
