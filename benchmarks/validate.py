@@ -44,10 +44,10 @@ def case_path(name):
     return os.path.join(CASES, name)
 
 
-def run(scene, record=None):
+def run(scene, record=None, check_dt=None):
     """Run a Scene as ``jaxsph run`` does (the time step re-checked against the current
-    flow after every frame unless the scene allows it above the limit); returns (frames
-    [(t, state-as-numpy, aux-as-numpy)], wall_s, error)."""
+    flow after every frame unless the scene allows it above the limit, or ``check_dt``
+    says otherwise); returns (frames [(t, state-as-numpy, aux-as-numpy)], wall_s, error)."""
     frames = []
 
     def writer(s, aux, t, step):
@@ -57,7 +57,8 @@ def run(scene, record=None):
 
     sim = Simulation(scene.cfg, scene.state, scene.params, t_frame=scene.t_frame,
                      n_frames=scene.n_frames, steps_per_frame=scene.steps_per_frame,
-                     log=lambda m: None, check_dt=not scene.allow_dt_above_limit)
+                     log=lambda m: None,
+                     check_dt=not scene.allow_dt_above_limit if check_dt is None else check_dt)
     t0 = time.perf_counter()
     err = None
     try:
@@ -373,10 +374,12 @@ def boundaries(quick, out):
     for wall in ("dummy_adami", "repulsive"):
         for gap in gaps:
             sc = tank_scene(wall, t_end, gap)
-            frames, wall_s, err = run(sc)
+            # a study of wrong gaps: how far the fluid falls, which the time-step re-check
+            # would stop first (the falling fluid's speed raises the viscous term)
+            frames, wall_s, err = run(sc, check_dt=False)
             if err:
                 rows.append(row(f"gap:{wall}", sc.n_particles, f"gap {gap} dx: run",
-                                err.split(";")[0], None, None, wall_s))
+                                err.split(";")[0].split(". ")[0], None, None, wall_s))
                 continue
             f = frames[0][1]["kind"] == 0
             y0 = frames[0][1]["x"][f, 1]
