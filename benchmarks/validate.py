@@ -58,7 +58,7 @@ def run(scene, record=None, check_dt=None):
     sim = Simulation(scene.cfg, scene.state, scene.params, t_frame=scene.t_frame,
                      n_frames=scene.n_frames, steps_per_frame=scene.steps_per_frame,
                      log=lambda m: None,
-                     check_dt=not scene.allow_dt_above_limit if check_dt is None else check_dt)
+                     check_dt=scene.check_dt if check_dt is None else check_dt)
     t0 = time.perf_counter()
     err = None
     try:

@@ -363,7 +363,7 @@ def _run(sc, args, t0) -> int:
 def _guard_options(sc, args) -> dict:
     """Simulation keywords for the run-time guards: the time-step re-check unless the
     scene sets ``time.allow_dt_above_limit``; per-step checks with ``--debug``."""
-    return {"check_dt": not sc.allow_dt_above_limit, "debug": bool(args.debug)}
+    return {"check_dt": sc.check_dt, "debug": bool(args.debug)}
 
 
 if __name__ == "__main__":  # pragma: no cover

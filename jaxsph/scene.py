@@ -177,6 +177,13 @@ class Scene:
     def n_particles(self) -> int:
         return int(self.state.n)
 
+    @property
+    def check_dt(self) -> bool:
+        """Whether a run re-checks dt against the current flow's time-step limit after
+        every frame (``Simulation(check_dt=...)``), as ``jaxsph run`` does: always,
+        unless the file sets ``time.allow_dt_above_limit``."""
+        return not self.allow_dt_above_limit
+
     def resolved(self) -> dict:
         """The scene as run: every default filled in, dt and the limits included."""
         out = copy.deepcopy(self.raw)

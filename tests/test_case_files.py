@@ -26,9 +26,9 @@ def test_scene_runs_its_first_frame_as_jaxsph_run_does(path):
     sc = load(path)
     sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=1,
                      steps_per_frame=sc.steps_per_frame, log=lambda m: None,
-                     check_dt=not sc.allow_dt_above_limit)
+                     check_dt=sc.check_dt)
     s = sim.run()  # raises SimulationError on any guard or a dt above the limit
     assert sim.stats.steps == sc.steps_per_frame
     assert np.all(np.isfinite(np.asarray(s.x))) and np.all(np.isfinite(np.asarray(s.v)))
-    if not sc.allow_dt_above_limit:
+    if sc.check_dt:
         assert 0.0 < sim.stats.max_dt_ratio <= 1.0

@@ -137,7 +137,8 @@ def test_a_particle_too_fast_for_the_skin_is_named():
     t_before = (err.step - 1) * dt  # run to the state before the failing step
     sc, sim, frames = run_case(liu, sets + [f"time.t_end={t_before}",
                                             f"time.output_every={t_before}"])
-    assert sc.steps_per_frame == err.step - 1 and sc.t_frame / sc.steps_per_frame == pytest.approx(dt)
+    assert sc.steps_per_frame == err.step - 1
+    assert sc.t_frame / sc.steps_per_frame == pytest.approx(dt)
     before = frames[-1][1]
     wide = Simulation(sc.cfg.replace(skin=sc.cfg.h_max), before, sc.params, t_frame=dt,
                       n_frames=1, steps_per_frame=1, log=lambda m: None)
