@@ -166,7 +166,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     try:
         sc = load_scene(case_path, file_sets + list(sets))
     except SceneError as e:
-        raise CalibrationError(f"case: {e}", file=file, key="case.file") from None
+        # the scene's own message names its file and key (an override's typo included)
+        raise CalibrationError(str(e), file=file, key="[case]") from None
     t_end = g("case", "t_end", float, sc.t_end, positive=True)
     n_frames = g("case", "n_frames", int, 1, positive=True)
     checkpoint = g("case", "checkpoint", str, "block")

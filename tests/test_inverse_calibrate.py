@@ -120,6 +120,8 @@ def test_set_overrides_follow_the_files_case_set(tmp_path):
                         "block.0.nope=1"], capture_output=True, text=True, cwd=ROOT,
                        env={**os.environ, "PYTHONPATH": ROOT})
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "nope" in r.stderr, r.stderr
+    # the scene's own file and key, once (was "case.file: case: <scene>: ...")
+    assert f"c.toml: [case]: {ROOT}/cases/sod_shock_tube_1d.toml: block[0].nope" in r.stderr
 
 
 def test_a_constant_fitted_without_bounds_stays_where_the_model_is_physical(tmp_path):
