@@ -10,8 +10,8 @@ from jaxsph.kernels import get as get_kernel
 from helpers import cfg_for
 
 
-def _brute(x, cfg):
-    rc = get_kernel(cfg.kernel).kappa * cfg.h_max
+def _brute(x, cfg, rc=None):
+    rc = get_kernel(cfg.kernel).kappa * cfg.h_max if rc is None else rc
     box = np.array(cfg.box)
     out = set()
     for i, j in itertools.permutations(range(len(x)), 2):
@@ -45,6 +45,14 @@ def test_matches_brute_force(dim, periodic, fmt):
     listed = _listed(nbrs, n, fmt)
     exact = _brute(x, cfg)
     assert exact <= listed  # every pair within kappa h is listed (skin pairs may be extra)
+    # and nothing else: every listed pair is within the list's radius kappa h_max + skin
+    # (the sparse format lists each pair once per direction, no pair twice)
+    assert listed <= _brute(x, cfg, neighbours.cutoff(cfg))
+    if fmt == "sparse":
+        pairs = np.asarray(nbrs.idx).T
+        assert len(pairs[(pairs < n).all(axis=1)]) == len(listed)
+    else:
+        assert int(np.sum(np.asarray(nbrs.idx) < n)) == len(listed)
     # after moving every particle by less than skin/4, the (possibly not rebuilt) list
     # still holds every pair within kappa h
     x2 = x + rng.uniform(-1, 1, x.shape) * 0.02 / 4 / np.sqrt(dim)

@@ -10,10 +10,10 @@ from jaxsph import timestep
 
 
 def _case(c, a, *, mu_max=0.0, effects=("pressure", "artificial_viscosity"), mu=0.0,
-          kind=None):
+          kind=None, alpha=1.0, beta=1.0):
     n = len(c)
     state = NS(kind=np.zeros(n, int) if kind is None else np.asarray(kind))
-    params = NS(alpha=1.0, beta=1.0, mu=mu)
+    params = NS(alpha=alpha, beta=beta, mu=mu)
     rates = NS(dv=np.column_stack([np.asarray(a, float), np.zeros(n)]))
     aux = NS(h=np.full(n, 0.13), c=np.asarray(c, float), rho=np.full(n, 1000.0),
              mu_max=mu_max)
@@ -33,15 +33,17 @@ def test_a_cold_particle_does_not_switch_off_the_viscous_criterion():
 
 
 def test_each_criterion_by_hand():
-    """force 0.4 sqrt(h / |a|) at the largest |a|; cfl_viscous with beta max mu_ij; Morris
-    0.125 rho h^2 / mu; a wall particle (kind 1) with a larger |a| does not count."""
+    """force 0.4 sqrt(h / |a|) at the largest |a|; cfl_viscous 0.25 h / (c + 0.6 (alpha c
+    + beta max mu_ij)) with alpha != beta (alpha and beta swapped: 0.25 x 0.13 / 44.9
+    instead of / 29.6); Morris 0.125 rho h^2 / mu; a wall particle (kind 1)
+    with a larger |a| does not count."""
     args = _case([10.0, 20.0, 5.0], [4.0, 9.0, 100.0], mu_max=3.0, mu=1e-3,
                  effects=("pressure", "artificial_viscosity", "physical_viscosity"),
-                 kind=[0, 0, 1])
+                 kind=[0, 0, 1], alpha=0.5, beta=2.0)
     lim = timestep.limits(*args)
     assert lim["force"] == pytest.approx(0.4 * np.sqrt(0.13 / 9.0), rel=1e-12)
-    assert lim["cfl_viscous"] == pytest.approx(0.25 * 0.13 / (20.0 + 0.6 * (20.0 + 3.0)),
-                                               rel=1e-12)
+    assert lim["cfl_viscous"] == pytest.approx(
+        0.25 * 0.13 / (20.0 + 0.6 * (0.5 * 20.0 + 2.0 * 3.0)), rel=1e-12)
     assert lim["morris"] == pytest.approx(0.125 * 1000.0 * 0.13**2 / 1e-3, rel=1e-12)
     per = timestep.limiting_particles(*args)
     assert {k: v[0] for k, v in per.items()} == lim

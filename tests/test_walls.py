@@ -143,22 +143,32 @@ def test_ghost_images_equal_explicit_mirror_particles(slip, density):
 
 def test_repulsive_force_is_monaghans_formula():
     """dv_i = D [(r0/r)^12 - (r0/r)^4] x_ij / r^2 from a boundary particle within r0,
-    nothing beyond r0, and no SPH coupling to the boundary particle."""
+    nothing beyond r0, and no SPH coupling to the boundary particle: the pair has a
+    pressure (rho = 1.05 rho0), approaches (artificial viscosity acts) and has a density
+    rate under continuity, all of which act when the second particle is fluid."""
     D, r0 = 2.0, 0.1
     for r in (0.06, 0.09, 0.11):
         x = np.array([[0.5, 0.5 + r], [0.5, 0.5]])
-        st = State(x=jnp.asarray(x), v=jnp.zeros((2, 2)), rho=jnp.ones(2), m=jnp.full(2, 0.01),
-                   kind=jnp.asarray([0, 1], jnp.int32))
         cfg = Config(dim=2, lo=(0.0, 0.0), hi=(1.0, 1.0), periodic=(False, False), dx=0.1,
-                     h_max=0.13, effects=("pressure", "wall_repulsion"), skin=0.03,
+                     h_max=0.13, effects=("pressure", "continuity", "artificial_viscosity",
+                                          "wall_repulsion"), skin=0.03,
                      dtype="float64", has_walls=True, density="continuity",
                      walls=(walls.WallModel("repulsive"),))
-        prm = Params.create(2, jnp.float64, wall_D=D, wall_r0=r0, c0=1.0, rho0=1.0)
-        r_, _ = _rhs(st, cfg, prm)
+        prm = Params.create(2, jnp.float64, wall_D=D, wall_r0=r0, c0=1.0, rho0=1.0,
+                            alpha=1.0, beta=2.0)
         q = r0 / r
         expect = D * (q**12 - q**4) / r**2 * r if r < r0 else 0.0
-        np.testing.assert_allclose(np.asarray(r_.dv[0]), [0.0, expect], rtol=1e-12,
+        rates = {}
+        for kinds in ([0, 1], [0, 0]):
+            st = State(x=jnp.asarray(x), v=jnp.asarray([[0.0, -0.3], [0.0, 0.0]]),
+                       rho=jnp.full(2, 1.05), m=jnp.full(2, 0.01),
+                       kind=jnp.asarray(kinds, jnp.int32))
+            rates[kinds[1]], _ = _rhs(st, cfg, prm)
+        # the same pair between two fluid particles: pressure, viscosity and continuity act
+        assert abs(float(rates[0].dv[0, 1])) > 1e-2 and abs(float(rates[0].drho[0])) > 1e-3
+        np.testing.assert_allclose(np.asarray(rates[1].dv[0]), [0.0, expect], rtol=1e-12,
                                    atol=1e-14)
+        assert float(rates[1].drho[0]) == 0.0
 
 
 TANK = """
