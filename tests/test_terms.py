@@ -1,4 +1,5 @@
 """Each term on a few particles against a direct, loop-by-loop evaluation of the formula."""
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -158,7 +159,8 @@ def test_two_particles_by_hand():
 
 def test_grad_h_density_is_self_consistent():
     """With grad-h terms, rho_i = sum_j m_j W(r_ij, h_i) and h_i = a (m_i/rho_i)^(1/d)
-    hold together after the Newton steps, and Omega_i matches its definition."""
+    hold together after the Newton steps (Omega_i is checked through the equations it
+    enters, in the test below)."""
     state = random_cloud(n=40, spread=1.0, seed=4, energy=True)
     cfg = cfg_for(h=0.6, smoothing="variable", grad_h=True, newton_iterations=8,
                   effects=("pressure", "energy"), density="summation", eos="gamma_law")
@@ -176,6 +178,66 @@ def test_grad_h_density_is_self_consistent():
     r = np.linalg.norm(x[:, None] - x[None], axis=-1)
     direct = np.array([np.sum(m * np.asarray(k.w(jnp.asarray(r[i]), h[i], 2))) for i in range(len(m))])
     np.testing.assert_allclose(rho, direct, rtol=1e-10)
+
+
+def test_grad_h_force_and_energy_rate_are_the_derivatives_of_the_thermal_energy():
+    """With grad-h terms (Price 2012, sec. 3.2) the SPH equations are the Euler-Lagrange
+    equations of L = sum_j m_j (v_j^2/2 - u_j(rho_j)) with rho_j the self-consistent
+    density of the h-rho solve and u_j = K_j rho_j^(gamma-1)/(gamma-1) at fixed entropy K_j.
+    So, independently of the formulas in pressure.py and energy.py:
+
+    * m_i dv_i/dt = -dE/dx_i with E(x) = sum_j m_j u_j(rho_j(x)) (central differences of
+      positions), and
+    * du_i/dt = p_i/rho_i^2 d rho_i/dt along the motion x + t v (central differences in t).
+
+    Both hold only with Omega_i = 1 + h_i/(d rho_i) sum_j m_j dW(r_ij, h_i)/dh_i: without
+    it (Omega = 1) the energy rate is off by more than 5% for most particles here."""
+    state = random_cloud(n=40, spread=1.0, seed=4, energy=True)
+    cfg = cfg_for(h=0.6, smoothing="variable", grad_h=True, newton_iterations=30,
+                  effects=("pressure", "energy"), density="summation", eos="gamma_law")
+    gam = 1.4
+    prm = Params.create(2, jnp.float64, h_factor=1.3, gamma=gam)
+    rhs = make_rhs(cfg)
+    idx = neighbour_idx(state, cfg)  # skin 0, a support of 2 h_max: all pairs listed
+    rates, aux = rhs(state, prm, idx)
+    rho0, p0, m = np.asarray(aux.rho), np.asarray(aux.p), np.asarray(state.m)
+    assert np.max(np.asarray(aux.h)) < 0.99 * cfg.h_max  # no particle's h is capped
+    K = p0 / rho0**gam  # each particle's entropy, held fixed
+
+    def rho_at(x):
+        st = dataclasses.replace(state, x=jnp.asarray(x), rho=jnp.asarray(rho0))
+        return np.asarray(rhs(st, prm, idx)[1].rho)
+
+    energy_at = lambda x: float(np.sum(m * K * rho_at(x) ** (gam - 1) / (gam - 1)))  # noqa: E731
+    x0, eps = np.asarray(state.x), 1e-6
+    force = m[:, None] * np.asarray(rates.dv)
+    for i in (0, 7, 19, 33):
+        for a in range(2):
+            e = np.zeros_like(x0)
+            e[i, a] = eps
+            fd = -(energy_at(x0 + e) - energy_at(x0 - e)) / (2 * eps)
+            assert fd == pytest.approx(force[i, a], rel=1e-6, abs=1e-9 * np.abs(force).max())
+    v0 = np.asarray(state.v)
+    drho_dt = (rho_at(x0 + eps * v0) - rho_at(x0 - eps * v0)) / (2 * eps)
+    np.testing.assert_allclose(np.asarray(rates.du), p0 / rho0**2 * drho_dt, rtol=1e-6)
+    # the same rate with Omega = 1, p_i/rho_i^2 sum_j m_j v_ij . grad_i W(r_ij, h_i), is
+    # off by the grad-h factor: the check above can tell
+    k, h = kernels.get(cfg.kernel), np.asarray(aux.h)
+    xij, vij = x0[:, None] - x0[None], v0[:, None] - v0[None]
+    r = np.linalg.norm(xij, axis=-1)
+    rs = np.where(r > 0, r, 1.0)
+    dw = np.where(r > 0, np.asarray(k.dw_dr(jnp.asarray(rs), jnp.asarray(h)[:, None], 2)), 0.0)
+    du_plain = p0 / rho0**2 * np.sum(m[None] * np.sum(vij * xij, -1) * dw / rs, axis=1)
+    off = np.abs(du_plain / (p0 / rho0**2 * drho_dt) - 1)
+    assert np.median(off) > 0.05, off
+    # both energy forms conserve momentum and total energy exactly (to round-off)
+    for form in ("asymmetric", "symmetric"):
+        rt, _ = make_rhs(cfg.replace(energy_form=form))(state, prm, idx)
+        dv, du = np.asarray(rt.dv), np.asarray(rt.du)
+        work = np.abs(m * np.sum(v0 * dv, -1)).sum()
+        assert abs(np.sum(m * (np.sum(v0 * dv, -1) + du))) < 1e-12 * work
+        np.testing.assert_allclose(np.sum(m[:, None] * dv, 0), 0.0,
+                                   atol=1e-13 * np.abs(m[:, None] * dv).sum())
 
 
 @pytest.mark.parametrize("spacing", [1.0, 1.25])
