@@ -351,6 +351,17 @@ def _tank_metrics(frames):
     return np.mean(pb) / (rho0 * g * (H - 0.0025)) - 1.0, max(vn)
 
 
+def _min_wall_distance(frames):
+    """The smallest distance between a fluid and a wall particle over the frames."""
+    best = np.inf
+    for _, s, _ in frames:
+        f, w = s["x"][s["kind"] == 0], s["x"][s["kind"] != 0]
+        for a in range(0, len(f), 256):
+            d = np.linalg.norm(f[a:a + 256, None] - w[None], axis=-1)
+            best = min(best, float(d.min()))
+    return best
+
+
 def hydrostatic(quick, out):
     t_end = 0.5 if quick else 1.0
     sc = tank_scene("dummy_adami", t_end)
@@ -358,11 +369,15 @@ def hydrostatic(quick, out):
     if err:
         return [row("hydrostatic", sc.n_particles, "run", err, "-", False, wall)]
     e, vn = _tank_metrics(frames)
+    gap = _min_wall_distance(frames) / 0.005
     rows = [row("hydrostatic", sc.n_particles, "bottom p / rho0 g H - 1 (2nd half)", abs(e),
                 0.01, abs(e) <= 0.01, wall),
             row("hydrostatic", sc.n_particles, "max |v| / sqrt(g H) (2nd half)", vn, None,
                 None, wall),
-            row("hydrostatic", sc.n_particles, "wall crossings", 0, 0, True, wall)]
+            # a crossing stops the run (the row above would be the error); this is how
+            # close the fluid came to the wall particles, against the initial dx
+            row("hydrostatic", sc.n_particles, "min fluid-wall distance / dx (all frames)",
+                gap, 0.8, gap >= 0.8, wall)]
     if out:
         plt = _plt()
         t, s, aux = frames[-1]
