@@ -451,8 +451,9 @@ def _dam(name, path, quick, out):
     T = np.array([t * np.sqrt(2 * g / a) for t, _, _ in frames])
     Z = np.array([validation.surge_front(s["x"][s["kind"] == 0]) / a for _, s, _ in frames])
     m = validation.front_vs_reference(T, Z, ref["T"], ref["Z"])
-    rows = [row(name, sc.n_particles, "mean |Z - Z_MM|, T in [0.5, 3]", m["raw"], 0.35,
-                m["raw"] <= 0.35 and m["ahead"] > 0, wall, f"ahead by {m['ahead']:+.3f}"),
+    # raw: 0.082 (2D) and 0.073 (3D) measured; gravity 10% too strong gives 0.20 (2D)
+    rows = [row(name, sc.n_particles, "mean |Z - Z_MM|, T in [0.5, 3]", m["raw"], 0.15,
+                m["raw"] <= 0.15 and m["ahead"] > 0, wall, f"ahead by {m['ahead']:+.3f}"),
             row(name, sc.n_particles, f"after best shift dT = {m['shift']:.3f}", m["shifted"],
                 0.08, m["shifted"] <= 0.08, wall)]
     if out:

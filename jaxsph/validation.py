@@ -75,11 +75,15 @@ def surge_front(x_fluid, axis: int = 0) -> float:
     return float(np.max(np.asarray(x_fluid)[:, axis]))
 
 
-def front_vs_reference(T, Z, T_ref, Z_ref, t_range=(0.5, 3.0), shifts=np.linspace(0, 0.3, 61)):
+def front_vs_reference(T, Z, T_ref, Z_ref, t_range=(0.5, 3.0),
+                       shifts=np.linspace(0, 0.15, 31)):
     """Compare a simulated front Z(T) with reference points on ``t_range``.
 
     Returns ``raw`` mean |Z - Z_ref|, ``ahead`` mean (Z - Z_ref), and ``shift``, ``shifted``:
-    the dT in ``shifts`` minimising mean |Z(T - dT) - Z_ref| and that minimum.
+    the dT in ``shifts`` minimising mean |Z(T - dT) - Z_ref| and that minimum.  The
+    shifts stop at 0.15 (the 2D and 3D cases' best shifts are 0.07 and 0.03): with up
+    to 0.3, a dam break with gravity 20% too strong matched the experiment after a
+    shift of 0.255 (0.018, better than the right gravity's 0.057).
     """
     T, Z = np.asarray(T), np.asarray(Z)
     sel = (np.asarray(T_ref) >= t_range[0]) & (np.asarray(T_ref) <= t_range[1])
