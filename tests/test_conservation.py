@@ -44,8 +44,15 @@ def test_mass_and_momentum(integrator, density, effects, eos):
     p1 = np.sum(np.asarray(s.m)[:, None] * np.asarray(s.v), axis=0)
     scale = np.sum(np.asarray(st.m) * np.linalg.norm(np.asarray(st.v), axis=1))
     assert np.all(np.abs(p1 - p0) < 1e-13 * scale * 100), (p0, p1)
-    np.testing.assert_array_equal(np.asarray(s.m), np.asarray(st.m))  # mass exact
+    np.testing.assert_array_equal(np.asarray(s.m), np.asarray(st.m))  # no code path changes m
     if eos == "gamma_law":  # total energy: kinetic + internal
-        e = lambda q: float(np.sum(np.asarray(q.m) * (0.5 * np.sum(np.asarray(q.v) ** 2, 1) + np.asarray(q.u))))
-        tol = {"euler": 2e-3, "leapfrog": 1e-4, "predictor_corrector": 1e-4}[integrator]
-        assert abs(e(s) - e(st)) / e(st) < tol
+        # measured against the kinetic energy the viscosity turned into heat (30% of it
+        # here), not against E, which is 98% internal energy: |dE| / |dKE| = 2.3e-3
+        # (Euler, first order in dt) and 2e-6 (leapfrog, predictor-corrector); without
+        # the viscous heating it is 0.93
+        ke = lambda q: float(np.sum(np.asarray(q.m) * 0.5 * np.sum(np.asarray(q.v) ** 2, 1)))  # noqa: E731
+        e = lambda q: ke(q) + float(np.sum(np.asarray(q.m) * np.asarray(q.u)))  # noqa: E731
+        d_ke = ke(s) - ke(st)
+        assert d_ke < -0.2 * ke(st)
+        tol = {"euler": 1e-2, "leapfrog": 1e-4, "predictor_corrector": 1e-4}[integrator]
+        assert abs(e(s) - e(st)) / abs(d_ke) < tol

@@ -53,7 +53,7 @@ def _check(sc, sim, frames):
     for t, s, a in frames:
         x, v, rho = np.asarray(s.x), np.asarray(s.v), np.asarray(a.rho)
         assert np.all(np.isfinite(x)) and np.all(np.isfinite(v)) and np.all(np.isfinite(rho))
-        assert np.sum(np.asarray(s.m)) == m0  # exactly: constant masses
+        assert np.sum(np.asarray(s.m)) == m0  # no code path may change a mass
         assert not np.any(np.asarray(walls.crossing_mask(s.x, s.kind, sc.cfg)))
         xf = x[fluid]
         assert xf[:, 0].min() > -0.5 * dx and xf[:, 0].max() < 5 * A + 0.5 * dx, t
@@ -66,9 +66,16 @@ def _check(sc, sim, frames):
     assert worst["e_gain"] < 0.005, worst
     assert worst["rho_dev"] < 0.2, worst  # U_R / c0 = 2 sqrt(gH) / 10 sqrt(gH)
     assert worst["v_ratio"] < 1.5, worst
-    # the flow did happen: the front reached the far wall and energy was dissipated
+    # the flow did happen: the front reached the far wall (within 1.5 dx of it) no
+    # sooner than Ritter's ideal front could (T* = sqrt(2): 4a at 2 sqrt(2 g a)) and by
+    # T* = 3.2 (Martin & Moyce's front, extrapolated from its last points, arrives at
+    # T* ~ 2.85; frames are 0.13 apart); and energy was dissipated
+    arrive = [t * math.sqrt(G / A) for t, s, _ in frames
+              if np.asarray(s.x)[fluid, 0].max() >= 5 * A - 1.5 * dx]
+    assert arrive and math.sqrt(2.0) <= arrive[0] <= 3.2, arrive[:1]
     assert _energy(frames[-1][1], fluid) / e0 < 0.9
-    print(f"{sc.name}: {sc.n_particles} particles, {sim.stats.steps} steps, "
+    print(f"{sc.name}: {sc.n_particles} particles, {sim.stats.steps} steps, front at the wall "
+          f"at T* {arrive[0]:.2f}, "
           f"E/E0 max {1 + worst['e_gain']:.4f}, end {_energy(frames[-1][1], fluid) / e0:.3f}; "
           f"max |rho/rho0 - 1| {worst['rho_dev']:.4f}; max |v| / (2 sqrt(g H)) "
           f"{worst['v_ratio']:.3f}")
