@@ -20,7 +20,9 @@ def _fit(name, overrides=None):
 def test_riemann_fit_beats_textbook_defaults():
     pb, fit = _fit("calibrate_sod_riemann.toml")
     assert fit.reason != "flags"
-    assert fit.loss < fit.initial_loss  # initial = alpha 1, beta 2
+    # initial = alpha 1, beta 2 (the textbook values): measured 2.18e-4 -> 9.97e-5 (0.46x)
+    assert fit.loss <= 0.6 * fit.initial_loss
+    assert fit.theta["alpha"] < 0.5  # far less viscosity than the textbook's (0.211)
     print(calibrate.report(fit))
 
 
@@ -28,7 +30,9 @@ def test_riemann_fit_beats_textbook_defaults():
 def test_dam_break_front_fit_lowers_the_misfit():
     pb, fit = _fit("calibrate_dam_break_front.toml")
     assert fit.reason != "flags"
-    assert fit.loss < fit.initial_loss
+    # measured 1.06e-2 -> 3.24e-3 (0.31x), alpha 0.1 -> 0.0606
+    assert fit.loss <= 0.5 * fit.initial_loss
+    assert 0.03 < fit.theta["alpha"] < 0.09
     print(calibrate.report(fit))
 
 
