@@ -44,7 +44,8 @@ __all__ = ["CHECKPOINTS", "FLAGS", "SimulationError", "make_step", "make_chunk",
 
 OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING, RHO_RANGE, NEGATIVE_U, LEFT_DOMAIN = (
     1, 2, 4, 8, 16, 32, 64, 128)
-FLAGS = {OVERFLOW: "neighbour-list overflow", NONFINITE: "non-finite value",
+FLAGS = {OVERFLOW: "neighbour-list overflow",
+         NONFINITE: "non-finite value or non-positive density",
          SKIN: "particle moved more than half the skin within a block",
          H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)",
          CROSSING: "fluid particle crossed a wall",
@@ -633,6 +634,44 @@ class Simulation:
             bad |= crossed
         return bad
 
+    def _reasons(self, state, idx, flags):
+        """What is wrong with each particle of ``idx``, with its value, e.g.
+        'rho = -1.02 <= 0' or 'h = 0.21 >= h_max 0.2' (the guards it trips)."""
+        x, v, rho = (np.asarray(a) for a in (state.x, state.v, state.rho))
+        u = None if state.u is None else np.asarray(state.u)
+        h = None if state.h is None else np.asarray(state.h)
+        kind = np.asarray(state.kind)
+        rng = (np.asarray(_out_of_density_range(rho, kind, self.cfg))
+               if flags & RHO_RANGE else np.zeros(len(rho), bool))
+        out = (np.asarray(_outside_domain(x, kind, self.cfg))
+               if flags & LEFT_DOMAIN else np.zeros(len(rho), bool))
+        crossed = (np.asarray(walls.crossing_mask(state.x, state.kind, self.cfg))
+                   if flags & CROSSING else np.zeros(len(rho), bool))
+        reasons = []
+        for i in idx:
+            r = [f"{name} not finite" for name, a in (("x", x), ("v", v))
+                 if not np.all(np.isfinite(a[i]))]
+            if not np.isfinite(rho[i]):
+                r.append("rho not finite")
+            elif rho[i] <= 0:
+                r.append(f"rho = {rho[i]:.5g} <= 0")
+            elif rng[i]:
+                lo, hi = self.cfg.density_range
+                r.append(f"rho = {rho[i]:.5g}, range [{lo:.5g}, {hi:.5g}]")
+            if u is not None and not np.isfinite(u[i]):
+                r.append("u not finite")
+            elif u is not None and u[i] < 0:
+                r.append(f"u = {u[i]:.5g} < 0")
+            if h is not None and kind[i] == 0 and h[i] >= self.cfg.h_max * (1 - 1e-6):
+                r.append(f"h = {h[i]:.5g} >= h_max {self.cfg.h_max:.5g}: raise "
+                         f"sph.h_max_factor")
+            if crossed[i]:
+                r.append("inside a wall")
+            if out[i]:
+                r.append("outside the domain")
+            reasons.append(", ".join(r))
+        return reasons
+
     def _fail(self, state, flags, first_bad, dt, fallback=None):
         here = int(_state_flags(state, self.cfg))  # what is wrong at the failing step
         flags = here or flags
@@ -642,11 +681,7 @@ class Simulation:
         idx = np.flatnonzero(bad)[:10]
         pos = np.asarray(state.x)[idx]
         t = self.t0 + (first_bad - self.step0) * dt
-        extra = [""] * len(idx)
-        if flags & RHO_RANGE:
-            lo, hi = self.cfg.density_range
-            extra = [f" (rho = {r:.5g}, range [{lo:.5g}, {hi:.5g}])"
-                     for r in np.asarray(state.rho)[idx]]
+        extra = [f" ({why})" if why else "" for why in self._reasons(state, idx, flags)]
         plist = "; ".join(f"#{i} at {np.array2string(p, precision=4)}{e}"
                           for i, p, e in zip(idx, pos, extra))
         raise SimulationError(

@@ -220,3 +220,62 @@ def test_a_skin_stop_caused_by_shifting_says_so():
     with pytest.raises(SimulationError, match="particle shifting .*form 'sun'.* not meant "
                                               "for free surfaces"):
         sim.run()
+
+
+EXPLODING = """
+[scene]
+name = "exploding"
+dim = 2
+dtype = "float64"
+[domain]
+lo = [-1.0, -1.0]
+hi = [1.0, 1.0]
+[sph]
+density = "continuity"
+integrator = "euler"
+skin = 20.0
+[eos]
+type = "tait"
+rho0 = 1.0
+c0 = 1.0
+[[block]]
+lo = [-0.5, -0.5]
+hi = [0.5, 0.5]
+dx = 0.1
+density = 1.0
+velocity = ["20*x", "20*y"]
+[guards]
+density_range = []
+[time]
+t_end = 0.2
+dt = 0.05
+allow_dt_above_limit = true
+output_every = 0.05
+"""
+
+
+def test_a_negative_density_is_named_with_its_value():
+    """A patch expanding at 20 x its size per unit time, one explicit Euler step of 0.05:
+    continuity drives rho_i = 1 + dt sum_j m_j v_ij . grad W_ij below zero at the patch's
+    edge.  The message names each particle with its density, which must be the Euler
+    step's rho_i computed here from the right-hand side (it used to say only "non-finite
+    value")."""
+    import re
+
+    from jaxsph import neighbours
+    from jaxsph.rhs import make_rhs
+    sc = loads(EXPLODING)
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    with pytest.raises(SimulationError) as e:
+        sim.run()
+    err, msg = e.value, str(e.value)
+    assert err.step == 1 and "non-positive density" in err.quantity
+    idx = neighbours.make(sc.cfg, warn=False).allocate(sc.state.x).idx
+    rates, _ = make_rhs(sc.cfg)(sc.state, sc.params, idx)
+    rho1 = np.asarray(sc.state.rho) + float(sc.params.dt) * np.asarray(rates.drho)
+    found = re.findall(r"#(\d+) at \[[^]]*\] \(rho = (-?[0-9.e+-]+) <= 0\)", msg)
+    assert [int(i) for i, _ in found] == list(err.particles), msg
+    for i, r in found:
+        assert float(r) == pytest.approx(rho1[int(i)], rel=1e-4) and rho1[int(i)] <= 0
+    assert int(np.sum(rho1 <= 0)) == int(re.search(r"(\d+) particle\(s\)", msg).group(1))
