@@ -367,6 +367,7 @@ def _build(raw: dict, file: str) -> Scene:
     ghosts = _ghosts(raw.get("ghost", []), dim, lo, hi, periodic, file)
     x = np.concatenate([b.x for b in blocks])
     _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts)
+    _check_precision(x, blocks, lo, hi, dtype, file)
 
     # ---- EOS constants
     prm = {}
@@ -847,6 +848,27 @@ def _ghost_no_go(g, dim):
     else:
         lo[g.axis] = g.at
     return (tuple(lo), tuple(hi))
+
+
+#: the coarsest position resolution (ulp at the domain's largest |coordinate|) a scene
+#: may have, as a fraction of its finest particle spacing
+RESOLUTION = 0.01
+
+
+def _check_precision(x, blocks, lo, hi, dtype, file):
+    """Refuse coordinates the dtype cannot resolve: at |x| = 1e6 a float32 ulp is 0.06,
+    so a lattice of dx = 0.05 there collapses onto 289 places for 400 particles, and
+    each step's displacement (a few percent of dx) is rounded away.  The limit is one
+    ulp <= RESOLUTION x the finest dx (float32: |x| up to ~84,000 dx)."""
+    dx_min = min(b.dx for b in blocks)
+    big = float(max(np.max(np.abs(lo)), np.max(np.abs(hi)), np.max(np.abs(x))))
+    ulp = float(np.spacing(np.asarray(big, dtype)))
+    if ulp > RESOLUTION * dx_min:
+        raise SceneError(
+            f"coordinates up to {big:.6g} are resolved to {ulp:.3g} in {dtype}, more than "
+            f"{RESOLUTION:g} of the finest particle spacing {dx_min:.6g}: positions and "
+            f"each step's displacement would be rounded away; move the origin into the "
+            f"domain (e.g. lo = 0) or set scene.dtype = 'float64'", file=file, key="domain")
 
 
 def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts=()):

@@ -213,6 +213,13 @@ ROWS = [
     # a block addressed by its name reaches the block: its dx is then checked
     ("set-block-by-name", S("block.gas.dx=0.03"), None,
      "{scene}: block[0].dx: the box [0.0]..[1.0] is not a whole number of spacings dx = 0.03"),
+    # float32 resolves |x| = 1e6 to 0.0625, more than the lattice spacing 0.05: the run
+    # merged particles and finished without a word
+    ("float32-far-from-origin",
+     S('scene.dtype="float32"', "domain.lo=[1000000.0]", "domain.hi=[1000001.0]",
+       "block.0.lo=[1000000.0]", "block.0.hi=[1000001.0]"), None,
+     "{scene}: domain: coordinates up to 1e+06 are resolved to 0.0625 in float32, more "
+     "than 0.01 of the finest particle spacing 0.05"),
     ("argument-type", ["--t-end", "abc"], None,
      "jaxsph run: argument --t-end: invalid float value: 'abc'"),
 ]
