@@ -419,6 +419,13 @@ def _build(raw: dict, file: str) -> Scene:
             raise SceneError("density diffusion is a term of the continuity equation: set "
                              "sph.density = 'continuity'", file=file,
                              key="effects.density_diffusion")
+        if eos_name not in ("tait", "linear"):
+            # 2 delta h c0 sum_j ...: c0 is the reference sound speed of a weakly
+            # compressible EOS; a gas has none (its c follows rho and u)
+            raise SceneError(f"density diffusion (delta-SPH) is for weakly compressible "
+                             f"flow: its coefficient uses eos.c0, which EOS {eos_name!r} "
+                             f"does not have (use 'tait' or 'linear')", file=file,
+                             key="effects.density_diffusion")
         prm["delta"] = dd.get("delta", float, 0.1, positive=True)
         dd.finish()
     repulsive = any(b.model is not None and b.model.type == "repulsive" for b in blocks) or \

@@ -213,6 +213,11 @@ ROWS = [
     # a block addressed by its name reaches the block: its dx is then checked
     ("set-block-by-name", S("block.gas.dx=0.03"), None,
      "{scene}: block[0].dx: the box [0.0]..[1.0] is not a whole number of spacings dx = 0.03"),
+    # delta-SPH's coefficient 2 delta h c0 read the default c0 = 1 of a gas
+    ("density-diffusion-gas", S('sph.density="continuity"', "effects.density_diffusion={delta=0.1}"),
+     None, "{scene}: effects.density_diffusion: density diffusion (delta-SPH) is for weakly "
+           "compressible flow: its coefficient uses eos.c0, which EOS 'gamma_law' does not "
+           "have"),
     # float32 resolves |x| = 1e6 to 0.0625, more than the lattice spacing 0.05: the run
     # merged particles and finished without a word
     ("float32-far-from-origin",
