@@ -387,6 +387,7 @@ def _build(raw: dict, file: str) -> Scene:
     eos_t.finish()
     for i, b in enumerate(blocks):
         if b.hydrostatic is not None:
+            _hydrostatic_gravity(b.hydrostatic[1], gravity, dim, i, file)
             _hydrostatic(b, i, eos_name, prm, file)
     if needs_u and en is None:
         raise SceneError(f"EOS {eos_name!r} needs the internal energy: add "
@@ -805,6 +806,17 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     else:
         rows = None
     return Block(name, kind, x, dx, rho, v, p, u, model, no_go, rows, hydro)
+
+
+def _hydrostatic_gravity(g, gravity, dim, i, file):
+    """The profile p = rho0 g (surface - y) balances [effects] gravity = (0, .., -g) only:
+    another gravity (or none) would start the block out of balance, silently."""
+    want = [0.0] * (dim - 1) + [-g]
+    if gravity is None or not np.allclose(gravity, want, rtol=1e-9, atol=1e-12 * g):
+        have = "no gravity" if gravity is None else f"gravity {list(map(float, gravity))}"
+        raise SceneError(f"the profile is in balance with gravity {want} (g = {g:g} down the "
+                         f"last axis), but [effects] has {have}", file=file,
+                         key=f"block[{i}].hydrostatic.g")
 
 
 def _hydrostatic(b, i, eos_name, prm, file):

@@ -8,6 +8,7 @@ cover it.
 """
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -325,3 +326,24 @@ def test_subprocess_exit_status_and_no_traceback(tmp_path, extra, edit, message)
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("jaxsph: error: ") and message in lines[0]
+
+
+@pytest.mark.parametrize("gravity,have", [("[0.0, -98.1]", "gravity [0.0, -98.1]"),
+                                          ("[0.0, 9.81]", "gravity [0.0, 9.81]"),
+                                          (None, "no gravity")])
+def test_a_hydrostatic_block_needs_the_gravity_it_balances(tmp_path, capsys, gravity, have):
+    """The tank's profile p = rho0 g (H - y) with g = 9.81: 10x gravity, gravity upwards or
+    none were accepted and started the water out of balance."""
+    path = os.path.join(ROOT, "cases", "hydrostatic_tank_2d.toml")
+    text = open(path).read()
+    assert "gravity = [0.0, -9.81]" in text
+    scene = tmp_path / "tank.toml"
+    text = text.replace("gravity = [0.0, -9.81]",
+                        "" if gravity is None else f"gravity = {gravity}")
+    if gravity is None:  # c0's depth rule needs gravity (refused on its own)
+        text = re.sub(r"\nc0 = [^\n]*", "\nc0 = 10.0", text)
+    scene.write_text(text)
+    line = _one_error_line(capsys, main(["info", str(scene)]))
+    assert (f"{scene}: block[0].hydrostatic.g: the profile is in balance with gravity "
+            f"[0.0, -9.81] (g = 9.81 down the last axis), but [effects] has {have}") in line
+    assert main(["info", path]) == 0  # the case as it is
