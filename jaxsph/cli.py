@@ -117,7 +117,14 @@ def output_problem(path: str, overwrite: bool) -> str | None:
     return None
 
 
-def main(argv=None) -> int:
+def entry():
+    """The console script: :func:`main`, leaving at once (``os._exit``) after a second
+    stop signal: the frame still computing would otherwise hold the interpreter's exit
+    until it is done (184 s for a 500,000-step frame)."""
+    sys.exit(main(exit_at_once=True))
+
+
+def main(argv=None, *, exit_at_once: bool = False) -> int:
     try:
         args = _parser().parse_args(argv)
     except _UsageError as e:
@@ -138,7 +145,7 @@ def main(argv=None) -> int:
     if args.cmd == "info":
         print(_info(sc))
         return 0
-    return _run(sc, args, t0)
+    return _run(sc, args, t0, exit_at_once)
 
 
 class _Stopped(Exception):
@@ -252,7 +259,7 @@ def _resume_dict(ck):
                                     "cell_list_capacity")}}
 
 
-def _run(sc, args, t0) -> int:
+def _run(sc, args, t0, exit_at_once=False) -> int:
     import numpy as np
 
     from . import __version__
@@ -353,7 +360,12 @@ def _run(sc, args, t0) -> int:
         except _Stopped as e:
             return interrupted(e.signum)
         except KeyboardInterrupt:
-            return interrupted(stops[0] if stops else signal.SIGINT)
+            rc = interrupted(stops[0] if stops else signal.SIGINT)
+            if exit_at_once:  # the file is closed; the frame in flight is abandoned
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(rc)
+            return rc
         finally:
             writer.close()
     ratio = (f"; largest dt / time-step limit {sim.stats.max_dt_ratio:.3g}"
@@ -371,4 +383,4 @@ def _guard_options(sc, args) -> dict:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

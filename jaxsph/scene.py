@@ -869,6 +869,9 @@ def _ghost_no_go(g, dim):
     return (tuple(lo), tuple(hi))
 
 
+#: the most steps a run may take (its step counter is an int32)
+MAX_STEPS = 2**31 - 1
+
 #: the coarsest position resolution (ulp at the domain's largest |coordinate|) a scene
 #: may have, as a fraction of its finest particle spacing
 RESOLUTION = 0.01
@@ -1030,6 +1033,17 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                 f"dt = {dt_given:.6g} is above the {crit} limit {limits[crit]:.6g} "
                 f"(limits: {', '.join(f'{k} {v:.4g}' for k, v in limits.items() if math.isfinite(v))}); "
                 f"lower it or set time.allow_dt_above_limit = true", file=file, key="time.dt")
+    # the step counter is an int32 in the compiled loop: a run longer than 2^31 - 1 steps
+    # (e.g. c0 = 1e8 at dt 1e-11) would wrap it, and would not end in any case
+    n_total = t_end / dt_target if dt_target > 0 else math.inf
+    if not n_total <= MAX_STEPS:
+        crit = min(limits, key=limits.get) if dt_lim is not None else None
+        why = (f" (the {crit} limit {limits[crit]:.4g} x cfl {cfl:g})"
+               if dt_given == "auto" and crit else "")
+        raise SceneError(f"dt = {dt_target:.4g}{why} gives {n_total:.3g} steps to t_end = "
+                         f"{t_end:g}, more than {MAX_STEPS:,}: check the constants that "
+                         f"set it (c0, densities, h) or shorten t_end", file=file,
+                         key="time.dt")
     # steps per neighbour block: particles may move skin/4 per block
     vmax0 = float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0
     c_scale = float(np.max(np.asarray(aux.c)))

@@ -348,6 +348,18 @@ def _diagnostics(cfg: Config, search):
     return jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
 
 
+def _wait(x, longest: float = 0.05):
+    """``x`` once computed, waiting in short sleeps rather than inside XLA: Python runs
+    signal handlers only between bytecodes, so a blocking read of a long frame's result
+    held off SIGINT / SIGTERM (and the CLI's second signal, which stops at once) until
+    the frame was done."""
+    pause = 1e-4
+    while hasattr(x, "is_ready") and not x.is_ready():
+        _time.sleep(pause)
+        pause = min(2 * pause, longest)
+    return x
+
+
 def plan_steps(t_frame: float, dt_max: float, k: int) -> tuple[int, int, float]:
     """Steps per frame (a multiple of k), the block length and dt <= dt_max."""
     n = max(1, math.ceil(t_frame / dt_max * (1 - 1e-12)))
@@ -466,7 +478,7 @@ class Simulation:
         frame = 0
         while frame < self.n_frames:
             carry, nbrs, flags, first_bad = self._advance(step, dt)
-            flags = int(flags)
+            flags = int(_wait(flags))
             if flags & OVERFLOW:
                 self._grow(self.carry.state)
                 continue

@@ -219,6 +219,11 @@ ROWS = [
      None, "{scene}: effects.density_diffusion: density diffusion (delta-SPH) is for weakly "
            "compressible flow: its coefficient uses eos.c0, which EOS 'gamma_law' does not "
            "have"),
+    # more steps than the compiled loop's int32 counter holds (c0 = 1e8 on the dam break
+    # printed 634,108,782 steps per frame and ran on without a word)
+    ("too-many-steps", S("time.dt=1e-12"), None,
+     "{scene}: time.dt: dt = 1e-12 gives 1e+10 steps to t_end = 0.01, more than "
+     "2,147,483,647"),
     # float32 resolves |x| = 1e6 to 0.0625, more than the lattice spacing 0.05: the run
     # merged particles and finished without a word
     ("float32-far-from-origin",

@@ -224,3 +224,34 @@ def test_sigkill_leaves_every_completed_frame(tmp_path):
     np.testing.assert_allclose(d["time"], 0.01 * np.arange(nf), rtol=1e-12)
     ck = output.read_checkpoint(out)  # and a resume point for the last of them
     assert ck["step"] == d["step"][-1]
+
+
+def test_a_second_signal_stops_a_long_frame_at_once(tmp_path):
+    """One frame of the wave is 19 million steps (t_end 1e5 in one frame, minutes).
+    The first SIGTERM is for 'after this frame'; the second must end the process at once
+    with the file closed: the Python handlers used to wait for the compiled frame, and
+    then the interpreter's exit waited for it again (184 s in a 500,000-step frame)."""
+    scene = tmp_path / "wave.toml"
+    scene.write_text(LONG.replace("output_every = 0.01", "output_every = 1e5")
+                     .replace("t_end = 1000.0", "t_end = 1e5"))
+    out = tmp_path / "wave.h5"
+    proc = subprocess.Popen([sys.executable, "-m", "jaxsph.cli", "run", str(scene), "--out",
+                             str(out)], cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": ROOT})
+    for line in proc.stderr:  # the frame starts once the chunk is compiled
+        if "compiled in" in line:
+            break
+    time.sleep(1.0)
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGTERM)
+    time.sleep(0.5)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert time.monotonic() - t0 < 10.0, err
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    assert "jaxsph: stopped by SIGTERM" in err and "1 frames kept" in err, err
+    assert len(output.read(out)["time"]) == 1  # the initial state, readable
