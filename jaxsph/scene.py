@@ -1008,6 +1008,10 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                  newton_iterations=newton, has_walls=has_walls, walls=tuple(models),
                  ghosts=tuple(ghosts), no_go=no_go, repulsion_powers=tuple(powers),
                  shifting=shift_form)
+    from .simulate import check_h_factor
+    why = check_h_factor(h_factor, cfg)  # a Simulation would refuse it: so do info and run
+    if why:
+        raise SceneError(why, file=file, key="sph.h_max_factor")
     # time-step limits from the initial state
     import warnings
     with warnings.catch_warnings():

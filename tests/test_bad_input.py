@@ -224,6 +224,10 @@ ROWS = [
     ("too-many-steps", S("time.dt=1e-12"), None,
      "{scene}: time.dt: dt = 1e-12 gives 1e+10 steps to t_end = 0.01, more than "
      "2,147,483,647"),
+    # constant h above the cut-off's h_max: `run` refused it, `info` printed the scene
+    ("h-above-h-max", S('sph.smoothing="constant"', "sph.h_max_factor=0.5"), None,
+     "{scene}: sph.h_max_factor: h_factor 2 gives h = 0.1, above the h_max 0.05 the "
+     "neighbour cut-off was built for (h_factor <= 1)"),
     # float32 resolves |x| = 1e6 to 0.0625, more than the lattice spacing 0.05: the run
     # merged particles and finished without a word
     ("float32-far-from-origin",
