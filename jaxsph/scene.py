@@ -931,6 +931,50 @@ def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts=()):
         k = idx[np.flatnonzero(counts > 1)[0]]
         raise SceneError(f"two particles at the same place {np.array2string(x[k], precision=5)} "
                          f"(overlapping blocks?)", file=file, key="block")
+    hit = _overlapping_fluid(blocks, dim)
+    if hit:
+        a, b, where, r = hit
+        raise SceneError(f"fluid blocks {a} and {b} overlap: particles closer than half the "
+                         f"finest fluid spacing ({r:.4g}) near {np.array2string(where, precision=5)}"
+                         f" (the overlap would hold twice the mass)", file=file,
+                         key=f"block[{b}]")
+
+
+def _overlapping_fluid(blocks, dim):
+    """(block a, block b, position, r) for the first two particles of different fluid
+    blocks closer than r = half the finest fluid dx, or None.  Blocks that only touch are
+    (dx_a + dx_b)/2 apart; overlapping lattices come closer.  A cell hash of size r: a
+    pair within r lies in the same or adjacent cells."""
+    import itertools
+    fl = [(i, b) for i, b in enumerate(blocks) if b.kind == 0]
+    if len(fl) < 2:
+        return None
+    x = np.concatenate([b.x for _, b in fl])
+    bid = np.concatenate([np.full(len(b.x), i) for i, b in fl])
+    r = 0.5 * min(b.dx for _, b in fl)
+    cell = np.floor((x - x.min(axis=0)) / r).astype(np.int64) + 1
+    ext = cell.max(axis=0) + 2
+
+    def enc(c):
+        k = np.zeros(len(c), np.int64)
+        for a in range(dim):
+            k = k * ext[a] + c[:, a]
+        return k
+
+    key = enc(cell)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    for off in itertools.product((-1, 0, 1), repeat=dim):
+        kq = enc(cell + np.asarray(off))
+        lo, hi = np.searchsorted(ks, kq, "left"), np.searchsorted(ks, kq, "right")
+        for w in range(int((hi - lo).max(initial=0))):
+            q = np.flatnonzero(lo + w < hi)
+            j = order[lo[q] + w]
+            close = (bid[q] != bid[j]) & (np.linalg.norm(x[q] - x[j], axis=1) < r)
+            if close.any():
+                k, m = q[close][0], j[close][0]
+                return (int(min(bid[k], bid[m])), int(max(bid[k], bid[m])), x[k], r)
+    return None
 
 
 def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_max, kernel,

@@ -228,6 +228,12 @@ ROWS = [
     ("h-above-h-max", S('sph.smoothing="constant"', "sph.h_max_factor=0.5"), None,
      "{scene}: sph.h_max_factor: h_factor 2 gives h = 0.1, above the h_max 0.05 the "
      "neighbour cut-off was built for (h_factor <= 1)"),
+    # a second fluid block a quarter spacing off the first: not coincident, but twice the
+    # mass where they overlap (accepted before; continuity density never noticed)
+    ("overlapping-blocks", [], ("[time]", SECOND_BLOCK.replace("lo = [0.0]", "lo = [0.0125]")
+                                .replace("hi = [0.5]", "hi = [0.5125]") + "\n[time]"),
+     "{scene}: block[1]: fluid blocks 0 and 1 overlap: particles closer than half the "
+     "finest fluid spacing (0.025) near"),
     # float32 resolves |x| = 1e6 to 0.0625, more than the lattice spacing 0.05: the run
     # merged particles and finished without a word
     ("float32-far-from-origin",
