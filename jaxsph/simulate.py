@@ -473,7 +473,7 @@ class Simulation:
         dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
         step = self.first_step
         if writer and write_initial:
-            writer(self.carry.state, self.aux(self.carry.state), self.t0, step)
+            writer(self._folded(self.carry.state), self.aux(self.carry.state), self.t0, step)
         t_start = _time.perf_counter()
         frame = 0
         while frame < self.n_frames:
@@ -511,7 +511,7 @@ class Simulation:
             self.stats.steps += self.spf
             t = self.t0 + (step - self.step0) * dt
             if writer:
-                writer(self.carry.state, self.aux(self.carry.state), t, step)
+                writer(self._folded(self.carry.state), self.aux(self.carry.state), t, step)
             if self.check_dt:
                 self._check_dt(self.carry, dt, step)
             if progress:
@@ -645,6 +645,18 @@ class Simulation:
             self.stats.crossings = int(crossed.sum())
             bad |= crossed
         return bad
+
+    def _folded(self, state):
+        """The state as written: positions on periodic axes folded into [lo, hi).  The
+        run folds them at each block's start, so a frame could hold a particle just
+        past the box; the carry itself (and so the run) is left as it is."""
+        if not any(self.cfg.periodic):
+            return state
+        lo, box = np.array(self.cfg.lo), np.array(self.cfg.box)
+        x = state.x
+        folded = (lo + jnp.mod(x - lo, box)).astype(x.dtype)
+        folded = jnp.where(folded >= lo + box, lo, folded)  # -tiny + box rounds onto hi
+        return dataclasses.replace(state, x=jnp.where(np.array(self.cfg.periodic), folded, x))
 
     def _reasons(self, state, idx, flags):
         """What is wrong with each particle of ``idx``, with its value, e.g.

@@ -313,3 +313,51 @@ def test_killed_writer_leaves_readable_file(tmp_path):
         np.testing.assert_array_equal(data["h"][i], np.full(50, float(i)))
     assert read_frame(path)["step"] == 1
     assert len(_xdmf_grids(path.with_suffix(".xdmf"))) == 2
+
+
+DRIFT = """
+[scene]
+name = "drift"
+dim = 2
+[domain]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+periodic = [true, true]
+[eos]
+type = "tait"
+rho0 = 1.0
+c0 = 10.0
+[[block]]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+dx = 0.1
+density = 1.0
+velocity = [1.0, 0.3]
+[time]
+t_end = 0.2
+output_every = 0.01
+"""
+
+
+def test_written_positions_on_periodic_axes_lie_in_the_box():
+    """A uniform periodic drift: the run folds positions at each neighbour block's start,
+    so at a frame's end some particles have crossed hi; the frames written must hold them
+    folded into [lo, hi) (the run's own carry is left as it is)."""
+    from jaxsph.scene import loads
+    from jaxsph.simulate import Simulation
+    sc = loads(DRIFT)
+    outside, written = [], []
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+
+    def writer(state, aux, t, step):
+        x = np.asarray(sim.carry.state.x)
+        outside.append(int(np.sum((x < 0.0) | (x >= 1.0))))
+        written.append(np.asarray(state.x))
+        d = (np.asarray(state.x) - x + 0.5) % 1.0 - 0.5  # the same place, periodically
+        assert np.max(np.abs(d)) < 1e-6
+
+    sim.run(writer=writer)
+    assert sum(outside) > 0  # the carry did hold crossed particles at some frames
+    w = np.stack(written)
+    assert np.all((w >= 0.0) & (w < 1.0))
