@@ -370,6 +370,11 @@ def _build(raw: dict, file: str) -> Scene:
     _check_precision(x, blocks, lo, hi, dtype, file)
 
     # ---- EOS constants
+    for k in eos_t.data:
+        if k != "type" and k in EOS_KEYS_ALL and k not in EOS_KEYS[eos_name]:
+            raise eos_t.err(k, f"EOS {eos_name!r} does not use {k} (it reads "
+                               f"{', '.join(sorted(EOS_KEYS[eos_name]))}): it would have "
+                               f"no effect")
     prm = {}
     needs_u = EOS[eos_name].needs_energy
     gas = eos_name in ("gamma_law", "ideal_gas")
@@ -868,6 +873,12 @@ def _ghost_no_go(g, dim):
         lo[g.axis] = g.at
     return (tuple(lo), tuple(hi))
 
+
+#: the [eos] constants each EOS reads (rho0 also sets the weakly compressible EOSs'
+#: density guard); any other one given is refused as having no effect
+EOS_KEYS = {"tait": {"rho0", "c0", "gamma", "p_background"}, "linear": {"rho0", "c0"},
+            "gamma_law": {"gamma"}, "ideal_gas": {"rho0", "gas_rt_m"}}
+EOS_KEYS_ALL = set().union(*EOS_KEYS.values())
 
 #: the most steps a run may take (its step counter is an int32)
 MAX_STEPS = 2**31 - 1

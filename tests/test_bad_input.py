@@ -234,6 +234,10 @@ ROWS = [
                                 .replace("hi = [0.5]", "hi = [0.5125]") + "\n[time]"),
      "{scene}: block[1]: fluid blocks 0 and 1 overlap: particles closer than half the "
      "finest fluid spacing (0.025) near"),
+    # an [eos] constant the EOS never reads (the gamma-law step reads gamma only)
+    ("eos-constant-unused", S("eos.c0=3.0"), None,
+     "{scene}: eos.c0: EOS 'gamma_law' does not use c0 (it reads gamma): it would have no "
+     "effect"),
     # float32 resolves |x| = 1e6 to 0.0625, more than the lattice spacing 0.05: the run
     # merged particles and finished without a word
     ("float32-far-from-origin",

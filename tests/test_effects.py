@@ -51,7 +51,10 @@ def _scopes(jaxpr):
 
 
 def _scene(effects, density="summation", eos="tait", extra=""):
-    return loads(BASE.format(effects=effects, density=density, eos=eos, extra=extra))
+    text = BASE.format(effects=effects, density=density, eos=eos, extra=extra)
+    if eos == "gamma_law":  # it reads gamma only (c0 and rho0 would be refused)
+        text = text.replace("c0 = 10.0\nrho0 = 1.0\n", "")
+    return loads(text)
 
 
 CASES = {
