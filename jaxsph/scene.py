@@ -1031,6 +1031,14 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     params = Params.create(dim, f, h_factor=h_factor, **prm)
     eos = eos_mod.get(eos_name)
     u = None
+    if not eos.needs_energy:
+        for i, b in enumerate(blocks):
+            for key, val in (("pressure", b.p), ("energy", b.u)):
+                if val is not None:  # p follows from rho here; nothing would read it
+                    raise SceneError(f"EOS {eos_name!r} has no internal energy and sets p "
+                                     f"from the density: give the block's density (or "
+                                     f"hydrostatic) instead", file=file,
+                                     key=f"block[{i}].{key}")
     if eos.needs_energy:
         us = []
         for b in blocks:

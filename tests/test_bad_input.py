@@ -366,3 +366,13 @@ def test_a_hydrostatic_block_needs_the_gravity_it_balances(tmp_path, capsys, gra
     assert (f"{scene}: block[0].hydrostatic.g: the profile is in balance with gravity "
             f"[0.0, -9.81] (g = 9.81 down the last axis), but [effects] has {have}") in line
     assert main(["info", path]) == 0  # the case as it is
+
+
+@pytest.mark.parametrize("key", ["pressure", "energy"])
+def test_a_pressure_or_energy_without_an_energy_eos_is_refused(capsys, key):
+    """Poiseuille (linear EOS, p = c0^2 rho): a block's pressure or energy was dropped
+    without a word; the density sets p."""
+    path = os.path.join(ROOT, "cases", "poiseuille_2d.toml")
+    line = _one_error_line(capsys, main(["info", path, "--set", f"block.0.{key}=99.0"]))
+    assert (f"{path}: block[0].{key}: EOS 'linear' has no internal energy and sets p from "
+            f"the density") in line
