@@ -207,6 +207,9 @@ def config_mismatch(file_config: str, scene_config: str) -> str | None:
                                                      k[0] == "resolved", k)):
         if k in _IGNORED_ON_RESUME or a.get(k) == b.get(k):
             continue
+        if k == ("eos", "c0") and k not in b:  # files before 12-18 gave gases a c0 they
+            continue                           # never read; the run is the same
+
         missing = "(absent)"
         return (f"{'.'.join(k)}: {a.get(k, missing)!r} in the file, "
                 f"{b.get(k, missing)!r} here")

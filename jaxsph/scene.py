@@ -195,7 +195,8 @@ class Scene:
             pressure_gradient=c.pressure_gradient, integrator=c.integrator,
             skin=c.skin / max(c.h_max, 1e-300), rebuild_every=c.rebuild_every,
             neighbour_format=c.neighbour_format, dx=c.dx)
-        out.setdefault("eos", {}).update(c0=_short(self.params.c0))
+        if "c0" in EOS_KEYS[c.eos]:  # a gas has none (and would refuse one)
+            out.setdefault("eos", {}).update(c0=_short(self.params.c0))
         out.setdefault("guards", {}).update(density_range=list(c.density_range))
         out.setdefault("time", {}).update(dt=self.dt, steps_per_frame=self.steps_per_frame,
                                           n_frames=self.n_frames)

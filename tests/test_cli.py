@@ -64,3 +64,18 @@ def test_info_lists_terms_and_limits(capsys):
     out = capsys.readouterr().out
     assert "terms        continuity, pressure, physical_viscosity" in out
     assert "morris" in out and "cfl_viscous" in out
+
+
+@pytest.mark.parametrize("case", ["sod_shock_tube_1d", "isothermal_shock_tube_1d",
+                                  "poiseuille_2d", "taylor_green_2d"])
+def test_the_resolved_scene_loads_again_for_every_eos(case):
+    """The config an output file holds (Scene.toml) is a scene file itself: one case per
+    EOS (gamma_law, ideal_gas, linear, tait) loads from it to the same particles, dt and
+    constants."""
+    from jaxsph.scene import load, loads
+    sc = load(os.path.join(ROOT, "cases", f"{case}.toml"))
+    again = loads(sc.toml())
+    assert again.dt == sc.dt and again.steps_per_frame == sc.steps_per_frame
+    np.testing.assert_array_equal(np.asarray(again.state.x), np.asarray(sc.state.x))
+    for name in ("c0", "rho0", "gamma", "alpha", "beta", "h_factor"):
+        assert float(getattr(again.params, name)) == float(getattr(sc.params, name)), name

@@ -236,11 +236,9 @@ def test_a_second_signal_stops_a_long_frame_at_once(tmp_path):
                      .replace("t_end = 1000.0", "t_end = 1e5"))
     out = tmp_path / "wave.h5"
     proc = subprocess.Popen([sys.executable, "-m", "jaxsph.cli", "run", str(scene), "--out",
-                             str(out)], cwd=ROOT, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONPATH": ROOT})
-    for line in proc.stderr:  # the frame starts once the chunk is compiled
-        if "compiled in" in line:
-            break
+                             str(out), "--quiet"], cwd=ROOT, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": ROOT})
+    _wait_frames(proc, out, 1)  # the initial frame is written: the long frame has begun
     time.sleep(1.0)
     assert proc.poll() is None
     proc.send_signal(signal.SIGTERM)
