@@ -624,27 +624,32 @@ class Simulation:
             "is in the output.",
             step=first_bad, time=t, quantity="skin", particles=(i,))
 
-    def _bad_particles(self, state, flags):
-        bad = np.zeros(state.n, bool)
-        for a in (state.x, state.v):
-            bad |= ~np.all(np.isfinite(np.asarray(a)), axis=1)
-        bad |= ~np.isfinite(np.asarray(state.rho)) | (np.asarray(state.rho) <= 0)
+    def _masks(self, state, flags):
+        """{what: (N,) bool} for each per-particle guard (the flag-gated ones only when
+        their flag is set): the one source of :meth:`_bad_particles` and :meth:`_reasons`."""
+        x, v, rho = (np.asarray(a) for a in (state.x, state.v, state.rho))
+        kind = np.asarray(state.kind)
+        m = {"x not finite": ~np.all(np.isfinite(x), axis=1),
+             "v not finite": ~np.all(np.isfinite(v), axis=1),
+             "rho not finite": ~np.isfinite(rho),
+             "rho <= 0": np.isfinite(rho) & (rho <= 0)}
         if state.u is not None:
-            bad |= ~np.isfinite(np.asarray(state.u)) | (np.asarray(state.u) < 0)
+            u = np.asarray(state.u)
+            m["u not finite"], m["u < 0"] = ~np.isfinite(u), np.isfinite(u) & (u < 0)
         if state.h is not None:
-            bad |= (np.asarray(state.kind) == 0) & (
-                np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))
+            m["h >= h_max"] = (kind == 0) & (np.asarray(state.h) >= self.cfg.h_max * (1 - 1e-6))
         if flags & RHO_RANGE:
-            bad |= np.asarray(_out_of_density_range(np.asarray(state.rho),
-                                                    np.asarray(state.kind), self.cfg))
+            m["density range"] = np.asarray(_out_of_density_range(rho, kind, self.cfg)) & (
+                rho > 0)  # (not also listed for a density already <= 0)
         if flags & LEFT_DOMAIN:
-            bad |= np.asarray(_outside_domain(np.asarray(state.x), np.asarray(state.kind),
-                                              self.cfg))
+            m["outside the domain"] = np.asarray(_outside_domain(x, kind, self.cfg))
         if flags & CROSSING:
-            crossed = np.asarray(walls.crossing_mask(state.x, state.kind, self.cfg))
-            self.stats.crossings = int(crossed.sum())
-            bad |= crossed
-        return bad
+            m["inside a wall"] = np.asarray(walls.crossing_mask(state.x, state.kind, self.cfg))
+            self.stats.crossings = int(m["inside a wall"].sum())
+        return m
+
+    def _bad_particles(self, state, flags):
+        return np.logical_or.reduce(list(self._masks(state, flags).values()))
 
     def _folded(self, state):
         """The state as written: positions on periodic axes folded into [lo, hi).  The
@@ -660,41 +665,19 @@ class Simulation:
 
     def _reasons(self, state, idx, flags):
         """What is wrong with each particle of ``idx``, with its value, e.g.
-        'rho = -1.02 <= 0' or 'h = 0.21 >= h_max 0.2' (the guards it trips)."""
-        x, v, rho = (np.asarray(a) for a in (state.x, state.v, state.rho))
+        'rho = -1.02 <= 0' or 'h = 0.21 >= h_max 0.2: raise sph.h_max_factor'."""
+        masks = self._masks(state, flags)
+        rho = np.asarray(state.rho)
         u = None if state.u is None else np.asarray(state.u)
         h = None if state.h is None else np.asarray(state.h)
-        kind = np.asarray(state.kind)
-        rng = (np.asarray(_out_of_density_range(rho, kind, self.cfg))
-               if flags & RHO_RANGE else np.zeros(len(rho), bool))
-        out = (np.asarray(_outside_domain(x, kind, self.cfg))
-               if flags & LEFT_DOMAIN else np.zeros(len(rho), bool))
-        crossed = (np.asarray(walls.crossing_mask(state.x, state.kind, self.cfg))
-                   if flags & CROSSING else np.zeros(len(rho), bool))
-        reasons = []
-        for i in idx:
-            r = [f"{name} not finite" for name, a in (("x", x), ("v", v))
-                 if not np.all(np.isfinite(a[i]))]
-            if not np.isfinite(rho[i]):
-                r.append("rho not finite")
-            elif rho[i] <= 0:
-                r.append(f"rho = {rho[i]:.5g} <= 0")
-            elif rng[i]:
-                lo, hi = self.cfg.density_range
-                r.append(f"rho = {rho[i]:.5g}, range [{lo:.5g}, {hi:.5g}]")
-            if u is not None and not np.isfinite(u[i]):
-                r.append("u not finite")
-            elif u is not None and u[i] < 0:
-                r.append(f"u = {u[i]:.5g} < 0")
-            if h is not None and kind[i] == 0 and h[i] >= self.cfg.h_max * (1 - 1e-6):
-                r.append(f"h = {h[i]:.5g} >= h_max {self.cfg.h_max:.5g}: raise "
-                         f"sph.h_max_factor")
-            if crossed[i]:
-                r.append("inside a wall")
-            if out[i]:
-                r.append("outside the domain")
-            reasons.append(", ".join(r))
-        return reasons
+        lo, hi = self.cfg.density_range or (None, None)
+        value = {"rho <= 0": lambda i: f"rho = {rho[i]:.5g} <= 0",
+                 "u < 0": lambda i: f"u = {u[i]:.5g} < 0",
+                 "h >= h_max": lambda i: (f"h = {h[i]:.5g} >= h_max {self.cfg.h_max:.5g}: "
+                                          f"raise sph.h_max_factor"),
+                 "density range": lambda i: f"rho = {rho[i]:.5g}, range [{lo:.5g}, {hi:.5g}]"}
+        return [", ".join(value[k](i) if k in value else k for k, m in masks.items() if m[i])
+                for i in idx]
 
     def _fail(self, state, flags, first_bad, dt, fallback=None):
         here = int(_state_flags(state, self.cfg))  # what is wrong at the failing step
