@@ -348,11 +348,12 @@ def _diagnostics(cfg: Config, search):
     return jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
 
 
-def _wait(x, longest: float = 0.05):
+def _wait(x, longest: float = 0.002):
     """``x`` once computed, waiting in short sleeps rather than inside XLA: Python runs
     signal handlers only between bytecodes, so a blocking read of a long frame's result
     held off SIGINT / SIGTERM (and the CLI's second signal, which stops at once) until
-    the frame was done."""
+    the frame was done.  Pauses grow to ``longest`` (2 ms: a frame ends at most that
+    much late; waking 500 times a second costs nothing measurable)."""
     pause = 1e-4
     while hasattr(x, "is_ready") and not x.is_ready():
         _time.sleep(pause)
