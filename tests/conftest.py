@@ -2,8 +2,23 @@
 round-off checks are meaningful; float32 paths are exercised by passing dtype
 'float32' explicitly."""
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+
+# One XLA compilation cache for this test run, shared by the xdist workers and every
+# subprocess they start (CLI runs, notebook kernels): many tests compile the same
+# programs (a case's chunk, jax-md's rebuild), and about half the suite's time is
+# compilation.  The folder is new for each run and removed at its end, so nothing
+# carries over between runs; a JAX_COMPILATION_CACHE_DIR already set is used as it is.
+# Measured on the 2-core machine: 436 tests 14:00 without, 11:40 with.
+_OWN_CACHE = None
+if "PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="jaxsph-tests-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
 
 import jax  # noqa: E402
 
@@ -17,3 +32,8 @@ def pytest_xdist_auto_num_workers(config):
     beyond a few workers the longest notebook test (about a minute) bounds the run."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return max(1, min(cores or 1, 4))
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
