@@ -180,7 +180,8 @@ def stop_requests(signals=(signal.SIGINT, signal.SIGTERM)):
             signal.signal(sig, h)
 
 
-_IGNORED_ON_RESUME = (("time", "t_end"), ("time", "n_frames"))
+# cfl: files before 12-18 kept it beside the dt it had set; dt itself is compared
+_IGNORED_ON_RESUME = (("time", "t_end"), ("time", "n_frames"), ("time", "cfl"))
 
 
 def _flat(d, prefix=()):

@@ -200,6 +200,7 @@ class Scene:
         out.setdefault("guards", {}).update(density_range=list(c.density_range))
         out.setdefault("time", {}).update(dt=self.dt, steps_per_frame=self.steps_per_frame,
                                           n_frames=self.n_frames)
+        out["time"].pop("cfl", None)  # folded into dt (and refused beside a numeric dt)
         out["resolved"] = {"particles": self.n_particles, "h_max": c.h_max,
                            "terms": list(c.effects),
                            "limits": {k: v for k, v in self.limits.items()
@@ -333,6 +334,7 @@ def _build(raw: dict, file: str) -> Scene:
     layout = sph.get("layout", str, "soa", choices=("soa", "aos"))
     h_max_factor = sph.get("h_max_factor", float, 1.0 if smoothing == "constant" else 1.5,
                            positive=True)
+    newton_given = "newton_iterations" in sph.data
     newton = sph.get("newton_iterations", int, 2, nonneg=True)
     dx_ref = sph.get("dx", float, None, positive=True) if "dx" in sph.data else None
     sph.finish()
@@ -342,6 +344,10 @@ def _build(raw: dict, file: str) -> Scene:
         raise SceneError("grad-h terms need smoothing = 'variable' and density = "
                          f"'summation' (they solve h and the plain sum together), not "
                          f"{smoothing!r} / {density!r}", file=file, key="sph.grad_h")
+    if newton_given and not grad_h:
+        raise SceneError("only the grad-h terms iterate (their Newton solve of h and rho); "
+                         "without sph.grad_h = true this has no effect: drop it",
+                         file=file, key="sph.newton_iterations")
 
     eff = _Table(raw.get("effects", {}), "effects", file)
     for k in eff.data:
@@ -467,6 +473,11 @@ def _build(raw: dict, file: str) -> Scene:
         if not powers[0] > powers[1]:
             raise SceneError(f"p1 = {powers[0]} must exceed p2 = {powers[1]}", file=file,
                              key="repulsion.p1")
+    elif rep_t.data:
+        raise SceneError("the [repulsion] constants are for repulsive walls (a wall block "
+                         "with boundary = 'repulsive', or a [[ghost]] with repulsive = "
+                         "true), and this scene has none: drop the table", file=file,
+                         key=f"repulsion.{next(iter(rep_t.data))}")
     rep_t.finish()
 
     effects = []
@@ -497,6 +508,10 @@ def _build(raw: dict, file: str) -> Scene:
                          key="time.dt")
     if isinstance(dt_given, float) and not dt_given > 0:
         raise SceneError(f"must be positive, got {dt_given}", file=file, key="time.dt")
+    if "cfl" in tt.data and dt_given != "auto":
+        raise tt.err("cfl", f"cfl scales the automatic time step (dt = cfl x the smallest "
+                            f"limit); with dt = {dt_given:g} given it has no effect: drop "
+                            f"one of the two")
     cfl = tt.get("cfl", float, 1.0, positive=True)
     out_every = tt.get("output_every", float, t_end / 20.0, positive=True)
     allow = tt.get("allow_dt_above_limit", bool, False)
@@ -695,6 +710,9 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     for a in range(dim):
         if not bhi[a] > blo[a]:
             raise t.err("hi", f"hi[{a}] = {bhi[a]} must exceed lo[{a}] = {blo[a]}")
+    if shape == "box" and "sides" in t.data:
+        raise t.err("sides", "sides are for shape = 'frame' or 'surface' (particles "
+                    "around or on the box); a 'box' wall fills lo..hi")
     if shape == "box":
         x = _lattice(blo, bhi, dx)
         if x is None:
@@ -858,6 +876,10 @@ def _ghosts(raw, dim, lo, hi, periodic, file):
         if vel[a] != 0.0:
             raise t.err("velocity", "a ghost wall moves only along itself (normal "
                         "component must be 0)")
+        if slip == "free_slip" and any(vel):
+            raise t.err("velocity", "a free-slip wall exerts no tangential stress, so its "
+                        "velocity has no effect (its images keep the fluid's tangential "
+                        "velocity): use slip = 'no_slip' for a moving wall, or drop velocity")
         rep_ = t.get("repulsive", bool, False)
         t.finish()
         out.append(Ghost(a, float(at), -1 if hi_side else 1, slip,

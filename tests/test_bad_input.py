@@ -245,6 +245,18 @@ ROWS = [
        "block.0.lo=[1000000.0]", "block.0.hi=[1000001.0]"), None,
      "{scene}: domain: coordinates up to 1e+06 are resolved to 0.0625 in float32, more "
      "than 0.01 of the finest particle spacing 0.05"),
+    # settings that were accepted and did nothing (user audit, 12-18)
+    ("cfl-beside-dt", S("time.dt=1e-4", "time.cfl=0.5"), None,
+     "{scene}: time.cfl: cfl scales the automatic time step (dt = cfl x the smallest "
+     "limit); with dt = 0.0001 given it has no effect"),
+    ("newton-without-grad-h", S("sph.newton_iterations=3"), None,
+     "{scene}: sph.newton_iterations: only the grad-h terms iterate"),
+    ("repulsion-without-repulsive-walls", S("repulsion.D=1.0"), None,
+     "{scene}: repulsion.D: the [repulsion] constants are for repulsive walls"),
+    ("sides-on-a-box-wall", [], ("[time]", WALL_FRAME.replace('"frame"', '"box"')
+                                 .replace("lo = [0.0]", "lo = [-0.15]")
+                                 .replace("hi = [1.0]", "hi = [0.0]") + "\n[time]"),
+     "{scene}: block[1].sides: sides are for shape = 'frame' or 'surface'"),
     ("argument-type", ["--t-end", "abc"], None,
      "jaxsph run: argument --t-end: invalid float value: 'abc'"),
 ]

@@ -79,3 +79,21 @@ def test_the_resolved_scene_loads_again_for_every_eos(case):
     np.testing.assert_array_equal(np.asarray(again.state.x), np.asarray(sc.state.x))
     for name in ("c0", "rho0", "gamma", "alpha", "beta", "h_factor"):
         assert float(getattr(again.params, name)) == float(getattr(sc.params, name)), name
+
+
+def test_a_file_from_before_cfl_was_folded_into_dt_still_resumes():
+    """Output files written before 12-18 hold time.cfl beside the dt it set; the resolved
+    scene now drops it (cfl is refused beside a numeric dt), and a resume compares dt."""
+    import tomllib
+
+    from jaxsph.cli import config_mismatch
+    from jaxsph import _toml
+    from jaxsph.scene import load
+    sc = load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"))
+    now = sc.toml()
+    assert "cfl" not in tomllib.loads(now)["time"]
+    old = tomllib.loads(now)
+    old["time"]["cfl"] = 0.5
+    assert config_mismatch(_toml.dumps(old), now) is None
+    old["time"]["dt"] = 2 * sc.dt  # another cfl gave another dt: that is still refused
+    assert config_mismatch(_toml.dumps(old), now).startswith("time.dt: ")

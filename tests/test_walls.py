@@ -236,6 +236,9 @@ def test_a_particle_through_a_wall_stops_the_run_with_its_index():
     ('[[ghost]]\nside = "bottom"\nat = 0.3', r"fluid particle\(s\) inside a wall"),
     ('[[ghost]]\nside = "botom"', r"ghost\[0\].side: unknown value 'botom' \(did you mean 'bottom'\?\)"),
     ('[[ghost]]\nside = "bottom"\nvelocity = [0.0, 1.0]', r"moves only along itself"),
+    # free slip mirrors the tangential velocity unchanged: a wall velocity did nothing
+    ('[[ghost]]\nside = "bottom"\nslip = "free_slip"\nvelocity = [1.0, 0.0]',
+     r"ghost\[0\].velocity: a free-slip wall exerts no tangential stress"),
     ('[[block]]\nkind = "wall"\nlo = [0.41, 0.0]\nhi = [0.51, 0.3]\ndx = 0.05\ndensity = 1.0',
      r"block\[0\]: \d+ fluid particle\(s\) inside a wall"),
 ])
