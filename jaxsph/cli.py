@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import math
 import os
 import signal
@@ -95,12 +96,58 @@ def _info(sc) -> str:
         f"density      {c.density}; pressure gradient {c.pressure_gradient}; EOS {c.eos}; "
         f"integrator {c.integrator}",
         f"terms        {', '.join(c.effects)}",
+        *_wall_lines(sc, kinds),
+        f"constants    {_constants(sc)}",
         f"time         t_end {sc.t_end:.6g}, {sc.n_frames} frames, {sc.steps_per_frame} steps per "
         f"frame, dt {sc.dt:.6g}",
         "dt limits    " + ", ".join(f"{k} {v:.6g}" for k, v in sc.limits.items()
                                     if math.isfinite(v)),
     ]
     return "\n".join(lines)
+
+
+def _wall_lines(sc, kinds) -> list:
+    """'walls' lines: each wall block's model and particle count, each ghost plane, and
+    the passes they compile (the named scopes of the step: wall_extrapolation for Adami
+    pressure or velocity, ghost_walls for the mirror images)."""
+    from . import walls
+    c = sc.cfg
+    models = c.walls or ((walls.DEFAULT_MODEL,) if c.has_walls else ())
+    out = []
+    for k, m in enumerate(models):
+        what = (f"{m.type}" if m.type == "repulsive" else
+                f"{m.type}, pressure {m.pressure}, velocity {m.velocity}")
+        out.append(f"{m.name or 'wall'!r} {what}, {kinds.get(k + 1, 0)} particles")
+    for g in c.ghosts:
+        v = f", moving {list(g.velocity)}" if any(g.velocity) else ""
+        rep = ", repulsive" if g.repulsive else ""
+        out.append(f"ghost plane {g.name or g.axis} at x[{g.axis}] = {g.at:.6g} "
+                   f"({g.slip}{v}{rep})")
+    passes = []
+    if walls.codes(c, lambda m: m.type == "dummy" and "adami" in (m.pressure, m.velocity)):
+        passes.append("wall_extrapolation")
+    if c.ghosts:
+        passes.append(f"ghost_walls ({len(walls.images(c))} image passes)")
+    if passes:
+        out.append("compiled: " + ", ".join(passes))
+    return [("walls        " if i == 0 else "             ") + t for i, t in enumerate(out)]
+
+
+def _constants(sc) -> str:
+    """The Params the compiled step reads, with their values (what sweep and calibrate
+    can vary), from the traced step itself (jaxsph.dependence)."""
+    import numpy as np
+
+    from . import neighbours
+    from .dependence import params_read
+    search = neighbours.make(sc.cfg, warn=False)
+    with neighbours.quiet():
+        read = params_read(sc.cfg, sc.state, sc.params, search.allocate(sc.state.x).idx)
+    def fmt(a):  # the shortest decimal that round-trips in the run's precision
+        one = lambda b: np.format_float_positional(b, unique=True, trim="-")  # noqa: E731
+        return one(a[()]) if a.ndim == 0 else "[" + ", ".join(one(b) for b in a) + "]"
+    return ", ".join(f"{f.name} {fmt(np.asarray(getattr(sc.params, f.name)))}"
+                     for f in dataclasses.fields(sc.params) if f.name in read)
 
 
 def output_problem(path: str, overwrite: bool) -> str | None:

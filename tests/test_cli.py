@@ -64,6 +64,52 @@ def test_info_lists_terms_and_limits(capsys):
     out = capsys.readouterr().out
     assert "terms        continuity, pressure, physical_viscosity" in out
     assert "morris" in out and "cfl_viscous" in out
+    # the constants the compiled step reads (no alpha, beta: no artificial viscosity)
+    const = next(line for line in out.splitlines() if line.startswith("constants"))
+    assert const.startswith("constants    h_factor 1.3, c0 10, rho0 1, gamma 7, mu 0.01, dt ")
+    assert "alpha" not in const and "beta" not in const
+    assert "walls" not in out
+
+
+def test_info_lists_wall_models_ghost_planes_and_their_passes(tmp_path, capsys):
+    """info names every pass the step compiles beyond the terms: the Adami extrapolation
+    of dummy walls, and the image passes of ghost planes (with slip and wall velocity)."""
+    assert main(["info", os.path.join(ROOT, "cases", "poiseuille_2d.toml")]) == 0
+    out = capsys.readouterr().out
+    assert ("walls        'bottom plate+top plate' dummy, pressure adami, velocity adami, "
+            "128 particles\n             compiled: wall_extrapolation\n") in out
+    scene = tmp_path / "ghosts.toml"
+    scene.write_text("""[scene]
+name = "ghosts"
+dim = 2
+[domain]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+periodic = [true, false]
+[eos]
+type = "tait"
+rho0 = 1.0
+c0 = 10.0
+[effects]
+physical_viscosity = { mu = 0.01 }
+[[block]]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+dx = 0.05
+density = 1.0
+[[ghost]]
+side = "bottom"
+[[ghost]]
+side = "top"
+velocity = [1.0, 0.0]
+[time]
+t_end = 0.01
+""")
+    assert main(["info", str(scene)]) == 0
+    out = capsys.readouterr().out
+    assert ("walls        ghost plane bottom at x[1] = 0 (no_slip)\n"
+            "             ghost plane top at x[1] = 1 (no_slip, moving [1.0, 0.0])\n"
+            "             compiled: ghost_walls (2 image passes)\n") in out
 
 
 @pytest.mark.parametrize("case", ["sod_shock_tube_1d", "isothermal_shock_tube_1d",
