@@ -30,7 +30,7 @@ from .kernels import get as get_kernel
 from .pairs import displacement_fn
 
 __all__ = ["NeighbourSearch", "cutoff", "make", "with_capacity", "allocate_with_room",
-           "uses_cell_list",
+           "uses_cell_list", "fit_capacity", "row_counts", "overflow_kind",
            "CAPACITY_STEP"]
 
 #: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
@@ -179,6 +179,25 @@ def with_capacity(nbrs, capacity: int, n: int):
     return nbrs.set(idx=idx, max_occupancy=capacity)
 
 
+def fit_capacity(nbrs, capacity: int, n: int):
+    """The list with exactly ``capacity`` slots (pairs or neighbours per row), padded or
+    trimmed: jax-md's allocate sizes a list at its own capacity multiplier times the
+    occupancy, which after a few overflows (the run raises the multiplier) is far wider
+    than asked (each slot costs a pair evaluation in the dense format).  Trimming keeps
+    every listed pair (jax-md packs them first), so ``capacity`` must be at least the
+    occupancy."""
+    nbrs = with_capacity(nbrs, capacity, n)
+    idx = nbrs.idx
+    if nbrs.format == partition.NeighborListFormat.Dense:
+        capacity = min(capacity, n)
+    if idx.shape[-1] <= capacity:
+        return nbrs
+    if occupancy(nbrs, n) > capacity:
+        raise ValueError(f"capacity {capacity} is below the list's occupancy "
+                         f"{occupancy(nbrs, n)}")
+    return nbrs.set(idx=idx[..., :capacity], max_occupancy=capacity)
+
+
 def allocate_with_room(search, x, factor: float = 1.25):
     """A list for positions ``x`` with ``factor`` x its occupancy as capacity (rounded up
     per particle), so a run can grow into it before it overflows."""
@@ -194,3 +213,21 @@ def occupancy(nbrs, n: int) -> int:
     if idx.shape[0] == 2 and nbrs.format != partition.NeighborListFormat.Dense:
         return int(np.sum(idx[0] < n))
     return int(np.max(np.sum(idx < n, axis=1)))
+
+
+def row_counts(nbrs, n: int) -> np.ndarray:
+    """Neighbours listed for each particle, shape (n,), in either format."""
+    idx = np.asarray(nbrs.idx)
+    if nbrs.format == partition.NeighborListFormat.Dense:
+        return np.sum(idx < n, axis=1)
+    return np.bincount(idx[0][idx[0] < n], minlength=n)[:n]
+
+
+def overflow_kind(nbrs) -> str:
+    """Which buffer of an overflowed list ran out: 'neighbour list', 'cell list' or both
+    ('neighbour list and cell list'); '' when none did."""
+    code = int(np.asarray(nbrs.error.code))
+    pec = partition.PartitionErrorCode
+    kinds = [name for bit, name in ((pec.NEIGHBOR_LIST_OVERFLOW, "neighbour list"),
+                                    (pec.CELL_LIST_OVERFLOW, "cell list")) if code & bit]
+    return " and ".join(kinds)

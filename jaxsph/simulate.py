@@ -58,6 +58,16 @@ FLAGS = {OVERFLOW: "neighbour-list overflow",
 #: reverse-mode memory schemes of :func:`make_chunk` / :func:`make_rollout`
 CHECKPOINTS = ("none", "step", "block", "nested")
 
+#: A run's neighbour list never grows beyond this many times its initial need (the
+#: fullest row, dense; all pairs, sparse), by EOS family; one at that ceiling that
+#: overflows stops the run (particles clumping; the rule and its measurements:
+#: :meth:`Simulation._grow`) ...
+MAX_NEIGHBOUR_GROWTH = {"liquid": 4.0, "gas": 32.0}
+#: ... as does an overflow after this many re-allocations in the run ...
+MAX_REALLOCATIONS = 8
+#: ... or after this many within one frame
+MAX_FRAME_REALLOCATIONS = 3
+
 
 def describe_flags(flags: int) -> str:
     return ", ".join(msg for bit, msg in FLAGS.items() if flags & bit) or "none"
@@ -225,9 +235,12 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
             first_bad = jnp.where((f != 0) & (first_bad < 0), n, first_bad)
             return (carry, flags | f, first_bad, n), None
 
+        before = first_bad
         (carry, flags, first_bad, n), _ = lax.scan(
             one, (carry, flags | ov, first_bad, n), None, length=k)
-        first_bad = jnp.where((ov != 0) & (first_bad < 0), n - k, first_bad)
+        # an overflow fails at the block's start, where the list was built, even when
+        # the steps on the short list then trip another guard
+        first_bad = jnp.where((ov != 0) & (before < 0), n - k, first_bad)
         return carry, flags, first_bad, n
 
     def chunk(carry, nbrs, params, step0):
@@ -391,13 +404,19 @@ class Simulation:
     def __init__(self, cfg: Config, state: State, params: Params, *, t_frame: float,
                  n_frames: int, steps_per_frame: int, log: Callable = None,
                  step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None,
-                 check_dt: bool = False, dt_tolerance: float = 0.0, debug: bool = False):
+                 check_dt: bool = False, dt_tolerance: float = 0.0, debug: bool = False,
+                 max_neighbour_growth: Optional[float] = None):
         """``check_dt``: after every frame (every step with ``debug``) re-evaluate the
         time-step criteria (:func:`jaxsph.timestep.limiting_particles`) for the current
         flow and stop with a :class:`SimulationError` when dt exceeds the smallest
         limit by more than the relative ``dt_tolerance``.  ``debug``: run one step per
         compiled call (neighbour list checked every step) and read the guard flags
-        after each, so a failure is reported at the state right after the bad step."""
+        after each, so a failure is reported at the state right after the bad step.
+        ``max_neighbour_growth``: the run stops when its list needs more than this many
+        times its initial capacity need (particles clumping or collapsing; see
+        :meth:`_grow`); None: :data:`MAX_NEIGHBOUR_GROWTH` for the EOS (4 for the weakly
+        compressible ``tait`` and ``linear``, 32 for gases).  Raise it for a physical
+        compression beyond that (an implosion)."""
         if debug:
             cfg = cfg.replace(rebuild_every=1)
         self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
@@ -426,6 +445,15 @@ class Simulation:
         else:
             self.nbrs = self._restore_nbrs(resume)
         self.stats.capacity = int(self.nbrs.idx.shape[-1])
+        # the reference of the clumping bound: the list's need at the start (dense: the
+        # fullest row; sparse: all pairs); on a resume, the resumed list's (the file does
+        # not keep the first frame's), so a resumed run allows the growth anew
+        if max_neighbour_growth is None:
+            max_neighbour_growth = MAX_NEIGHBOUR_GROWTH[
+                "liquid" if cfg.eos in ("tait", "linear") else "gas"]
+        self.max_neighbour_growth = float(max_neighbour_growth)
+        self.initial_occupancy = max(1, neighbours.occupancy(self.nbrs, n))
+        self._frame_reallocs = 0  # re-allocations of the frame in progress
         with neighbours.quiet():
             self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
         if resume is not None:
@@ -480,9 +508,12 @@ class Simulation:
         while frame < self.n_frames:
             carry, nbrs, flags, first_bad = self._advance(step, dt)
             flags = int(_wait(flags))
-            if flags & OVERFLOW:
-                self._grow(self.carry.state)
+            if flags & OVERFLOW and (flags == OVERFLOW or
+                                     self._overflowed_first(step, int(first_bad))):
+                self._overflow(step, int(first_bad), dt, carry, nbrs)
                 continue
+            # (an overflow that followed another guard's failure is that failure's doing)
+            flags &= ~OVERFLOW
             if flags & SKIN and flags & ~(SKIN | OVERFLOW):
                 # another guard fired in the chunk too: if it fired first, it is the
                 # failure (an h beyond h_max, say, whose particle then flies off), and
@@ -509,6 +540,7 @@ class Simulation:
             self.carry, self.nbrs = carry, nbrs
             step += self.spf
             frame += 1
+            self._frame_reallocs = 0
             self.stats.steps += self.spf
             t = self.t0 + (step - self.step0) * dt
             if writer:
@@ -557,27 +589,166 @@ class Simulation:
             f"time.allow_dt_above_limit = true. The last good frame is in the output.",
             step=step, time=t, quantity=f"dt ({crit})", particles=(i,))
 
-    def _grow(self, state):
+    def _overflowed_first(self, step, first_bad):
+        """Did the list overflow at ``first_bad`` (the first failing step of the frame
+        from ``step``), rather than after another guard had fired?  An overflow is dated
+        to its block's start, where no state guard can fire (a bad state fails the step
+        that made it), so: no state guard at that step, and the list rebuilt there into
+        its capacity overflows."""
+        state = self.carry.state if first_bad <= step else self._replay(step, first_bad)
+        if int(_state_flags(state, self.cfg) | _param_flags(self.params, self.cfg)):
+            return False
+        with neighbours.quiet():
+            return bool(self.search.rebuild(state.x, self.nbrs).did_buffer_overflow)
+
+    def _overflow(self, step, first_bad, dt, carry, nbrs):
+        """The frame from ``step`` overflowed its list (``carry`` and ``nbrs`` as the
+        chunk left them), first in the block from step ``first_bad``: re-allocate, or
+        stop (see :meth:`_grow`)."""
+        self._grow(self.carry.state, end_state=carry.state, at_step=max(first_bad, step),
+                   dt=dt, kind=neighbours.overflow_kind(nbrs), frame_start=step)
+
+    def _grow(self, state, *, end_state=None, at_step=None, dt=None, kind="",
+              frame_start=None):
+        """A larger list for the chunk that starts at ``state``, whose list overflowed at
+        step ``at_step`` and which ended (on the short list) at ``end_state``; or a
+        :class:`SimulationError` when the growth runs away.
+
+        Sizing: 1.5x what a fresh build needs at the chunk's start or its end, whichever
+        is more (the end state ran on a short list, so it is an estimate; it sizes a
+        list outgrown early in a frame, by a shock, in one step rather than in 1.5x
+        steps from the frame's start), and at least 1.5x the old capacity; the cell list
+        gets 1.5x more room per cell.  The list is cut to that capacity (jax-md builds it
+        at its multiplier, 1.25 x 1.5^k, times the occupancy).
+
+        The rule that stops it.  A list may grow while a denser region forms, but when
+        particles clump or collapse the count a particle needs grows without bound, and
+        each re-allocation re-runs the frame (the old rule, 1.5x more per overflow and a
+        stop after 8, took 8 re-runs of a collapsing frame, 90 s, to say only "particles
+        are clumping").  Measured peak need over the initial (the fullest row; every
+        shipped case at its test resolution): liquids at most 1.33x (dam breaks 1.29x /
+        1.33x, the tensile instability's pairing 1.25x at 50 x 50 and 1.29x at 25 x 25,
+        the tank 1.21x, shear flows 1.03x; the default density guard allows 2x); gases
+        4.6x by t_end in the strong shock (Toro 3; 6.2x later, the gamma = 1.4 shock's
+        density ratio being 6, and its colliding periodic images would reach about 21x,
+        6 x 3.5, had the energy guard not stopped that run), 1.5x colliding streams,
+        1.0x Sod and the isothermal tube.  A homologous collapse
+        (tests/stability/test_guards.py) needs 1.8x by t = 0.18, 2.8x by 0.34, 4.2x by
+        0.48, 11x by 0.72, 16x (387 of its 400 particles) by 1.  So the capacity never grows
+        beyond ``max_neighbour_growth`` x the initial need (dense: the fullest row;
+        sparse: all pairs): 4x for ``tait`` and ``linear`` (3x the liquids' measured
+        peak, 2x the density guard's), 32x for gases (above a reflected gamma = 1.4 shock;
+        a 3D implosion needs more: raise it).  A list at that ceiling that overflows
+        stops the run, at the block where a particle first needs more (the state there
+        recomputed for the report).  Two backstops catch growth the ceiling does not
+        bound (a cell list overflowing on its own): a fourth re-allocation within one
+        frame (after three, each with 1.5x room, the need grew 3.4x within the frame) and
+        a ninth in the run.  Each stop names the step, time, the most crowded particles
+        with their counts against the capacity, and what to change."""
         n = state.n
+        dense = self.cfg.neighbour_format == "dense"
+        if dt is None:
+            dt = self.t_frame / self.spf
         self.stats.reallocations += 1
-        if self.stats.reallocations > 8:
-            raise SimulationError("the neighbour list keeps overflowing after 8 "
-                                  "re-allocations: particles are clumping")
-        self._cap_mult *= 1.5  # also gives the cell list more room per cell
-        self.search = neighbours.make(self.cfg, warn=False,
-                                      capacity_multiplier=self._cap_mult)
-        nb = self.search.allocate(state.x)
-        occ = neighbours.occupancy(nb, n)
-        cap = neighbours.rounded_capacity(occ, n, self.cfg.neighbour_format == "dense", 1.5)
-        # the overflow happened later in the chunk (a shock compressing the gas), so the
-        # start's occupancy can be below the old capacity: grow by 1.5x at least
-        cap = max(cap, int(math.ceil(1.5 * self.stats.capacity)))
-        self.log(f"jaxsph: neighbour list overflowed within the chunk (capacity "
-                 f"{self.stats.capacity}; {occ} in use at its start); re-running the chunk "
-                 f"with capacity {cap}")
-        self.nbrs = neighbours.with_capacity(nb, cap, n)
-        self.stats.capacity = cap
+        self._frame_reallocs += 1
+        old = self.stats.capacity
+        old_cells = self.nbrs.cell_list_capacity
+        ceiling = max(int(self.max_neighbour_growth * self.initial_occupancy), old)
+        why = None
+        if self._frame_reallocs > MAX_FRAME_REALLOCATIONS:
+            why = (f"the list overflowed again after {MAX_FRAME_REALLOCATIONS} "
+                   f"re-allocations within this frame, each with 1.5x room")
+        elif self.stats.reallocations > MAX_REALLOCATIONS:
+            why = f"the list overflowed again after {MAX_REALLOCATIONS} re-allocations"
+        elif old >= ceiling and kind != "cell list":
+            why = (f"the capacity is at its ceiling, {self.max_neighbour_growth:g}x the "
+                   f"initial need")
+        mult = self._cap_mult * 1.5  # also gives the cell list more room per cell
+        search = neighbours.make(self.cfg, warn=False, capacity_multiplier=mult)
+        if why is not None:
+            self._fail_neighbours(frame_start, at_step, dt, kind, why, search)
+        nb = search.allocate(state.x)
+        need = neighbours.occupancy(nb, n)
+        cell_cap = nb.cell_list_capacity
+        if end_state is not None and bool(np.all(np.isfinite(np.asarray(end_state.x)))):
+            probe = search.allocate(end_state.x)
+            need = max(need, neighbours.occupancy(probe, n))
+            if cell_cap is not None and probe.cell_list_capacity is not None:
+                cell_cap = max(cell_cap, probe.cell_list_capacity)
+        cap = neighbours.rounded_capacity(need, n, dense, 1.5)
+        cap = max(cap, old if kind == "cell list" else int(math.ceil(1.5 * old)))
+        cap = max(min(cap, ceiling), neighbours.occupancy(nb, n))
+        nb = neighbours.fit_capacity(nb, cap, n)
+        if cell_cap is not None:
+            nb = nb.set(cell_list_capacity=cell_cap)
+        self._cap_mult, self.search, self.nbrs = mult, search, nb
+        self.stats.capacity = int(nb.idx.shape[-1])
+        where = "" if at_step is None else (
+            f" at step {at_step} (t = {self.t0 + (at_step - self.step0) * dt:.6g})")
+        held = (f"{old_cells} particles per cell" if kind == "cell list" else
+                f"capacity {old}")
+        unit = "neighbours per particle" if dense else "pairs"
+        self.log(f"jaxsph: {kind or 'neighbour list'} overflowed{where}, {held}: about "
+                 f"{need} {unit} needed by the frame's end, "
+                 f"{need / self.initial_occupancy:.3g}x the initial {self.initial_occupancy}; "
+                 f"re-running the frame with capacity {self.stats.capacity}"
+                 + (" (the ceiling)" if cap >= ceiling else ""))
         self._compile()
+
+    def _fail_neighbours(self, frame_start, at_step, dt, kind, why, search):
+        """Stop a run whose neighbour list keeps overflowing: the state at the failing
+        step recomputed, then the step, time, the most crowded particles (neighbour
+        count, position, density, pressure) against the capacity, and what to change."""
+        n = self.carry.state.n
+        dense = self.cfg.neighbour_format == "dense"
+        if frame_start is None or at_step is None or at_step <= frame_start:
+            at_step = self.first_step if at_step is None else at_step
+            state = self.carry.state
+        else:
+            state = self._replay(frame_start, at_step)
+        rows = neighbours.row_counts(search.allocate(state.x), n)
+        t = self.t0 + (at_step - self.step0) * dt
+        ref = self.initial_occupancy
+        order = np.argsort(-rows, kind="stable")[:5]
+        x, rho = np.asarray(state.x), np.asarray(state.rho)
+        from . import eos as eos_mod
+        p = np.asarray(eos_mod.get(self.cfg.eos).pressure(state.rho, state.u, self.params))
+        plist = "; ".join(f"#{i} at {np.array2string(x[i], precision=4)} ({int(rows[i])} "
+                          f"neighbours, rho = {rho[i]:.5g}, p = {p[i]:.5g})" for i in order)
+        top = int(rows[order[0]])
+        if dense:
+            need = (f"particle #{order[0]} needs {top} neighbours against a capacity of "
+                    f"{self.stats.capacity} per particle, {top / ref:.3g}x the largest "
+                    f"initial count ({ref})")
+        else:
+            pairs = int(rows.sum())
+            need = (f"the list needs {pairs} pairs against a capacity of "
+                    f"{self.stats.capacity}, {pairs / ref:.3g}x the initial {ref}; "
+                    f"particle #{order[0]} has {top} neighbours")
+        frame = ("" if frame_start is None else
+                 f" (in the frame from step {frame_start} to {frame_start + self.spf}; "
+                 f"{self.stats.reallocations - 1} re-allocation(s) in the run, "
+                 f"{self._frame_reallocs - 1} in this frame)")
+        hints = []
+        fluid = np.asarray(state.kind)[order] == 0
+        if np.any(p[order][fluid] < 0):
+            hints.append("their pressure is negative, and a negative pressure pulls SPH "
+                         "particles together (the tensile instability): make p > 0 with "
+                         "eos.p_background (tait) or add effects.shifting")
+        if not self.cfg.density_range and self.cfg.eos in ("tait", "linear"):
+            hints.append("guards.density_range is off, so nothing stopped the fluid "
+                         f"compressing (rho up to {rho.max():.5g})")
+        hints.append("check what drives the particles together (initial velocities, body "
+                     "forces, a time step too large for the pressure to push back)")
+        hints.append("if the compression is physical (a strong shock, an implosion), allow "
+                     f"more with Simulation(max_neighbour_growth=...), now "
+                     f"{self.max_neighbour_growth:g}")
+        raise SimulationError(
+            f"run stopped at step {at_step} (t = {t:.6g}): {kind or 'neighbour list'} "
+            f"overflow, particles are clumping: {need}; {why}{frame}. The most crowded: "
+            f"{plist}. To change: {'; '.join(hints)}. The last good frame is in the output.",
+            step=at_step, time=t, quantity="neighbours",
+            particles=tuple(int(i) for i in order))
 
     def _replay(self, step, first_bad):
         """The state right after step ``first_bad``, recomputed from the frame's start

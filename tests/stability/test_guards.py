@@ -1,8 +1,10 @@
 """Run-time guards that stop a run with the step, time, quantity and particles: the
-density range, a particle leaving the domain, a constant h above the cut-off's h_max and
-a particle too fast for the neighbour list's skin (:mod:`jaxsph.simulate`)."""
+density range, a particle leaving the domain, a constant h above the cut-off's h_max, a
+particle too fast for the neighbour list's skin and a neighbour list that keeps
+overflowing as particles collapse (:mod:`jaxsph.simulate`)."""
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -279,3 +281,103 @@ def test_a_negative_density_is_named_with_its_value():
     for i, r in found:
         assert float(r) == pytest.approx(rho1[int(i)], rel=1e-4) and rho1[int(i)] <= 0
     assert int(np.sum(rho1 <= 0)) == int(re.search(r"(\d+) particle\(s\)", msg).group(1))
+
+
+#: a 20 x 20 patch moving homologously towards its centre (v = -(x - x_c)), with a sound
+#: speed too low (0.05, against |v| up to 0.28) to stop it and the density guard off: every
+#: particle reaches the centre at t = 1, so the neighbour count grows as 1 / (1 - t)^2
+COLLAPSE = """
+[scene]
+name = "collapse"
+dim = 2
+[domain]
+lo = [0.0, 0.0]
+hi = [1.0, 1.0]
+[sph]
+density = "continuity"
+integrator = "leapfrog"
+neighbour_format = "{fmt}"
+rebuild_every = 3
+[eos]
+type = "linear"
+rho0 = 1.0
+c0 = 0.05
+[[block]]
+name = "blob"
+lo = [0.3, 0.3]
+hi = [0.7, 0.7]
+dx = 0.02
+density = 1.0
+velocity = ["-(x-0.5)", "-(y-0.5)"]
+[guards]
+density_range = []
+[time]
+t_end = {t_end}
+dt = {dt}
+allow_dt_above_limit = true
+output_every = {every}
+"""
+
+
+def _collapse(t_end, fmt="dense", dt=0.002, every=0.05, **kw):
+    sc = loads(COLLAPSE.format(t_end=t_end, fmt=fmt, dt=repr(dt), every=repr(every)),
+               file="collapse.toml")
+    msgs = []
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=msgs.append, **kw)
+    return sc, sim, msgs
+
+
+def test_a_growing_neighbour_list_is_re_allocated_and_the_run_goes_on():
+    """Up to t = 0.3 the collapsing patch needs 2.5x its initial neighbours (60 of 24,
+    measured): a growth within the ceiling (4x for a liquid EOS), so the list is
+    re-allocated (each time said, with the step) and the run ends."""
+    sc, sim, msgs = _collapse(0.3)
+    sim.run()
+    assert 2 <= sim.stats.reallocations <= 4, msgs
+    assert all(" overflowed at step " in m and "re-running the frame" in m for m in msgs), msgs
+    assert sim.initial_occupancy == 24 and sim.stats.capacity <= 4 * 24
+
+
+@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+def test_a_collapse_stops_at_the_neighbour_ceiling_naming_the_particles(fmt):
+    """The patch left to collapse: the list may grow to 4x its initial need and no
+    further, and the first block where a particle needs more stops the run, at t = 0.48
+    (dense, measured; 100 neighbours > 96) and 0.53 (sparse, all pairs past 4x), after
+    at most 4 re-allocations.  The old rule (1.5x more per overflow, a stop after 8) let
+    this run finish with 387 neighbours a particle (and re-ran a 1600-particle frame
+    collapsing within itself 8 times, 90 s, for "particles are clumping" alone).  The message
+    names the step, time, the most crowded particles and their counts against the
+    capacity, and what to change; checked independently for dense: the same scene run
+    with the ceiling raised, up to that step, has that particle with that count."""
+    sc, sim, msgs = _collapse(1.0, fmt)
+    with pytest.raises(SimulationError) as e:
+        sim.run()
+    err, msg = e.value, str(e.value)
+    dt = sc.t_frame / sc.steps_per_frame
+    assert err.quantity == "neighbours" and len(err.particles) == 5
+    assert err.time == pytest.approx(err.step * dt) and 0.4 < err.time < 0.6
+    assert sim.stats.reallocations <= 4, msgs
+    assert msg.startswith(f"run stopped at step {err.step} (t = ")
+    assert "particles are clumping" in msg and "the capacity is at its ceiling, 4x" in msg
+    assert f"The most crowded: #{err.particles[0]} at [" in msg
+    assert "guards.density_range is off" in msg and "max_neighbour_growth" in msg
+    if fmt == "sparse":
+        m = re.search(r"the list needs (\d+) pairs against a capacity of (\d+), ", msg)
+        assert m, msg
+        pairs, cap = int(m.group(1)), int(m.group(2))
+        assert cap == sim.stats.capacity <= 4 * sim.initial_occupancy < pairs
+        return
+    m = re.search(rf"particle #{err.particles[0]} needs (\d+) neighbours against a "
+                  r"capacity of (\d+) per particle", msg)
+    assert m, msg
+    count, cap = int(m.group(1)), int(m.group(2))
+    assert cap == sim.stats.capacity <= 4 * 24 < count
+    # the same run, the ceiling raised, stopped at that step: that particle, that count
+    from jaxsph import neighbours
+    t = err.step * dt
+    sc2, wide, _ = _collapse(t, dt=dt, every=t, max_neighbour_growth=100.0)
+    assert sc2.steps_per_frame == err.step and sc2.n_frames == 1
+    state = wide.run()
+    rows = neighbours.row_counts(wide.search.allocate(state.x), state.n)
+    assert int(rows.max()) == count and int(rows[err.particles[0]]) == count
