@@ -429,8 +429,10 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
 
 def _guard_options(sc, args) -> dict:
     """Simulation keywords for the run-time guards: the time-step re-check unless the
-    scene sets ``time.allow_dt_above_limit``; per-step checks with ``--debug``."""
-    return {"check_dt": sc.check_dt, "debug": bool(args.debug)}
+    scene sets ``time.allow_dt_above_limit``; per-step checks with ``--debug``; the
+    neighbour list's growth bound from ``guards.max_neighbour_growth``."""
+    return {"check_dt": sc.check_dt, "debug": bool(args.debug),
+            "max_neighbour_growth": sc.max_neighbour_growth}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,7 +12,8 @@ skin, rebuild_every, neighbour_format; ``[eos]`` type and constants; ``[effects]
 gravity, artificial_viscosity, physical_viscosity, energy, shifting; ``[[block]]``
 particle blocks (fluid or wall: dummy or repulsive); ``[[ghost]]`` mirror walls;
 ``[repulsion]`` the repulsive wall force's constants; ``[time]`` t_end, dt, cfl,
-output_every, allow_dt_above_limit; ``[guards]`` density_range; ``[output]`` file.
+output_every, allow_dt_above_limit; ``[guards]`` density_range, max_neighbour_growth;
+``[output]`` file.
 """
 from __future__ import annotations
 
@@ -172,6 +173,7 @@ class Scene:
     output: str | None
     blocks: list = field(default_factory=list)
     name: str = ""
+    max_neighbour_growth: float | None = None  # [guards]; None: the EOS's default
 
     @property
     def n_particles(self) -> int:
@@ -563,7 +565,7 @@ def _build(raw: dict, file: str) -> Scene:
                 f"kernel support plus skin ({2 * (kappa + skin_h) * h_max:.4g})",
                 file=file, key="domain.hi")
 
-    density_range = _density_range(raw, eos_name, prm["rho0"], blocks, file)
+    density_range, growth = _density_range(raw, eos_name, prm["rho0"], blocks, file)
     raw_copy = copy.deepcopy(raw)
     scene = _prepare(raw_copy, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref,
                     h_max, kernel, tuple(effects), density, pgrad, eos_name, smoothing,
@@ -571,6 +573,7 @@ def _build(raw: dict, file: str) -> Scene:
                     layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
                     allow, output, ghosts, powers, shift_form)
     scene.cfg = scene.cfg.replace(density_range=density_range)
+    scene.max_neighbour_growth = growth
     return scene
 
 
@@ -579,7 +582,13 @@ DENSITY_RANGE_WCSPH = (0.5, 2.0)
 
 
 def _density_range(raw, eos_name, rho0, blocks, file):
-    """``[guards] density_range = [min, max]`` (absolute; ``[]`` for none).  Default:
+    """(density range, max_neighbour_growth) from ``[guards]``.
+
+    ``max_neighbour_growth``: how many times its initial need the neighbour list may
+    grow before a run stops as clumping (``Simulation(max_neighbour_growth=...)``;
+    None: the EOS's default, :data:`jaxsph.simulate.MAX_NEIGHBOUR_GROWTH`).
+
+    ``density_range = [min, max]`` (absolute; ``[]`` for none).  Default:
     [0.5, 2] rho0 for 'tait' and 'linear' (at Mach 0.1 the density varies by ~1%; a
     particle at half or twice rho0 means the run has failed), none for gas EOSs (a
     strong shock compresses 6-fold, a rarefaction approaches vacuum)."""
@@ -587,9 +596,13 @@ def _density_range(raw, eos_name, rho0, blocks, file):
     default = ([f * rho0 for f in DENSITY_RANGE_WCSPH] if eos_name in ("tait", "linear")
                else [])
     rng = g.get("density_range", list, default)
+    growth = g.get("max_neighbour_growth", float, None, positive=True)
     g.finish()
+    if growth is not None and not growth >= 1.0:
+        raise g.err("max_neighbour_growth", f"{growth:g} is below 1: the list must hold "
+                                            f"at least the initial neighbours")
     if not rng:
-        return ()
+        return (), growth
     if (len(rng) != 2 or not all(isinstance(r, (int, float)) and not isinstance(r, bool)
                                  for r in rng) or not 0 <= rng[0] < rng[1]):
         raise SceneError(f"expected [min, max] with 0 <= min < max, got {rng!r}", file=file,
@@ -600,7 +613,7 @@ def _density_range(raw, eos_name, rho0, blocks, file):
             raise SceneError(f"the initial density ({b.rho.min():.5g} .. {b.rho.max():.5g}) "
                              f"is outside guards.density_range [{lo:.5g}, {hi:.5g}]",
                              file=file, key=f"block[{i}]")
-    return (lo, hi)
+    return (lo, hi), growth
 
 
 def _effect_table(eff, k, file):

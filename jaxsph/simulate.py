@@ -741,7 +741,8 @@ class Simulation:
         hints.append("check what drives the particles together (initial velocities, body "
                      "forces, a time step too large for the pressure to push back)")
         hints.append("if the compression is physical (a strong shock, an implosion), allow "
-                     f"more with Simulation(max_neighbour_growth=...), now "
+                     f"more with guards.max_neighbour_growth in the scene (or "
+                     f"Simulation(max_neighbour_growth=...)), now "
                      f"{self.max_neighbour_growth:g}")
         raise SimulationError(
             f"run stopped at step {at_step} (t = {t:.6g}): {kind or 'neighbour list'} "

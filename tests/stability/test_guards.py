@@ -381,3 +381,20 @@ def test_a_collapse_stops_at_the_neighbour_ceiling_naming_the_particles(fmt):
     state = wide.run()
     rows = neighbours.row_counts(wide.search.allocate(state.x), state.n)
     assert int(rows.max()) == count and int(rows[err.particles[0]]) == count
+
+
+def test_the_growth_bound_is_a_scene_key(tmp_path, capsys):
+    """guards.max_neighbour_growth reaches `jaxsph run`: the collapse to t = 0.3 (2.5x
+    its initial need, which the default 4x lets finish) stops at a bound of 2x; values
+    below 1 are refused at load."""
+    from jaxsph.cli import main
+    text = COLLAPSE.format(t_end=0.3, fmt="dense", dt="0.002", every="0.05").replace(
+        "density_range = []", "density_range = []\nmax_neighbour_growth = 2.0")
+    path = tmp_path / "collapse.toml"
+    path.write_text(text)
+    rc = main(["run", str(path), "--out", str(tmp_path / "c.h5"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc != 0 and "the capacity is at its ceiling, 2x the initial need" in err, err
+    path.write_text(text.replace("max_neighbour_growth = 2.0", "max_neighbour_growth = 0.5"))
+    assert main(["info", str(path)]) == 2
+    assert "guards.max_neighbour_growth: 0.5 is below 1" in capsys.readouterr().err
