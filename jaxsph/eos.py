@@ -24,7 +24,11 @@ from typing import Callable, NamedTuple, Optional
 
 import jax.numpy as jnp
 
-__all__ = ["EquationOfState", "EOS", "get", "sound_speed_rule"]
+__all__ = ["EquationOfState", "EOS", "WEAKLY_COMPRESSIBLE", "get", "sound_speed_rule"]
+
+#: the EOSs of a weakly compressible liquid (a reference density and sound speed c0;
+#: the density stays within a few percent of rho0); the others are gases
+WEAKLY_COMPRESSIBLE = ("tait", "linear")
 
 
 class EquationOfState(NamedTuple):

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from . import _toml
-from .eos import EOS, sound_speed_rule
+from .eos import EOS, WEAKLY_COMPRESSIBLE, sound_speed_rule
 from .expr import ExpressionError, evaluate
 from .kernels import KERNELS
 from .smoothing import SYMMETRISATIONS
@@ -434,7 +434,7 @@ def _build(raw: dict, file: str) -> Scene:
             raise SceneError("density diffusion is a term of the continuity equation: set "
                              "sph.density = 'continuity'", file=file,
                              key="effects.density_diffusion")
-        if eos_name not in ("tait", "linear"):
+        if eos_name not in WEAKLY_COMPRESSIBLE:
             # 2 delta h c0 sum_j ...: c0 is the reference sound speed of a weakly
             # compressible EOS; a gas has none (its c follows rho and u)
             raise SceneError(f"density diffusion (delta-SPH) is for weakly compressible "
@@ -593,7 +593,7 @@ def _density_range(raw, eos_name, rho0, blocks, file):
     particle at half or twice rho0 means the run has failed), none for gas EOSs (a
     strong shock compresses 6-fold, a rarefaction approaches vacuum)."""
     g = _Table(raw.get("guards", {}), "guards", file)
-    default = ([f * rho0 for f in DENSITY_RANGE_WCSPH] if eos_name in ("tait", "linear")
+    default = ([f * rho0 for f in DENSITY_RANGE_WCSPH] if eos_name in WEAKLY_COMPRESSIBLE
                else [])
     rng = g.get("density_range", list, default)
     growth = g.get("max_neighbour_growth", float, None, positive=True)
@@ -1153,7 +1153,7 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     g = float(np.linalg.norm(prm.get("gravity", [0.0]))) if "gravity" in prm else 0.0
     heights = x[:, -1].max() - x[:, -1].min()
     v_scale = max(vmax0, math.sqrt(2 * g * heights), 0.1 * c_scale if eos_name in
-                  ("tait", "linear") else c_scale, 1e-30)
+                  WEAKLY_COMPRESSIBLE else c_scale, 1e-30)
     k = rebuild if rebuild > 0 else int(max(1, min(50, math.floor(0.25 * skin / (v_scale * dt_target)))))
     spf, k, dt = plan_steps(t_frame, dt_target, k)
     cfg = cfg.replace(rebuild_every=k)

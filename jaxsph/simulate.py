@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import integrators, neighbours, walls
+from . import eos as eos_mod, integrators, neighbours, walls
 from .integrators import Carry
 from .pairs import displacement_fn
 from .rhs import make_rhs
@@ -450,7 +450,7 @@ class Simulation:
         # not keep the first frame's), so a resumed run allows the growth anew
         if max_neighbour_growth is None:
             max_neighbour_growth = MAX_NEIGHBOUR_GROWTH[
-                "liquid" if cfg.eos in ("tait", "linear") else "gas"]
+                "liquid" if cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE else "gas"]
         self.max_neighbour_growth = float(max_neighbour_growth)
         self.initial_occupancy = max(1, neighbours.occupancy(self.nbrs, n))
         self._frame_reallocs = 0  # re-allocations of the frame in progress
@@ -510,7 +510,9 @@ class Simulation:
             flags = int(_wait(flags))
             if flags & OVERFLOW and (flags == OVERFLOW or
                                      self._overflowed_first(step, int(first_bad))):
-                self._overflow(step, int(first_bad), dt, carry, nbrs)
+                self._grow(self.carry.state, end_state=carry.state,
+                           at_step=max(int(first_bad), step), dt=dt,
+                           kind=neighbours.overflow_kind(nbrs), frame_start=step)
                 continue
             # (an overflow that followed another guard's failure is that failure's doing)
             flags &= ~OVERFLOW
@@ -600,13 +602,6 @@ class Simulation:
             return False
         with neighbours.quiet():
             return bool(self.search.rebuild(state.x, self.nbrs).did_buffer_overflow)
-
-    def _overflow(self, step, first_bad, dt, carry, nbrs):
-        """The frame from ``step`` overflowed its list (``carry`` and ``nbrs`` as the
-        chunk left them), first in the block from step ``first_bad``: re-allocate, or
-        stop (see :meth:`_grow`)."""
-        self._grow(self.carry.state, end_state=carry.state, at_step=max(first_bad, step),
-                   dt=dt, kind=neighbours.overflow_kind(nbrs), frame_start=step)
 
     def _grow(self, state, *, end_state=None, at_step=None, dt=None, kind="",
               frame_start=None):
@@ -711,7 +706,6 @@ class Simulation:
         ref = self.initial_occupancy
         order = np.argsort(-rows, kind="stable")[:5]
         x, rho = np.asarray(state.x), np.asarray(state.rho)
-        from . import eos as eos_mod
         p = np.asarray(eos_mod.get(self.cfg.eos).pressure(state.rho, state.u, self.params))
         plist = "; ".join(f"#{i} at {np.array2string(x[i], precision=4)} ({int(rows[i])} "
                           f"neighbours, rho = {rho[i]:.5g}, p = {p[i]:.5g})" for i in order)
@@ -735,7 +729,7 @@ class Simulation:
             hints.append("their pressure is negative, and a negative pressure pulls SPH "
                          "particles together (the tensile instability): make p > 0 with "
                          "eos.p_background (tait) or add effects.shifting")
-        if not self.cfg.density_range and self.cfg.eos in ("tait", "linear"):
+        if not self.cfg.density_range and self.cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE:
             hints.append("guards.density_range is off, so nothing stopped the fluid "
                          f"compressing (rho up to {rho.max():.5g})")
         hints.append("check what drives the particles together (initial velocities, body "
