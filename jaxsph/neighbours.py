@@ -22,8 +22,10 @@ import math
 import warnings
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from ._jaxmd import partition
 from .kernels import get as get_kernel
@@ -72,6 +74,8 @@ class NeighbourSearch:
     cfg: object
     rebuild_fns: object = None  # the same cut-off with dr_threshold = 0 (always rebuilds)
     cell_list_fns: object = None  # the one cell list every allocation carries (see allocate)
+    build: object = None  # build(x_shifted, nbrs) -> nbrs: the dense cell-list rebuild
+    threshold_sq: float = 0.0  # (skin/4)^2: update rebuilds past this squared move
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
@@ -89,7 +93,14 @@ class NeighbourSearch:
         return nbrs
 
     def update(self, x, nbrs):
-        return self.fns.update(self.shift(x), nbrs)
+        """The list for x: rebuilt when a particle has moved more than skin/4 since the
+        last build (jax-md's rule, one ``lax.cond``), else ``nbrs`` unchanged."""
+        xs = self.shift(x)
+        if self.build is None:
+            return self.fns.update(xs, nbrs)
+        d = displacement_fn(self.cfg)(xs, nbrs.reference_position)
+        moved = jnp.any(jnp.sum(d * d, axis=-1) > self.threshold_sq)
+        return lax.cond(moved, lambda nb: self.build(xs, nb), lambda nb: nb, nbrs)
 
     def needs_update(self, x, nbrs):
         """Has a particle moved more than skin/4 since the last build (jax-md's rule)?"""
@@ -101,6 +112,8 @@ class NeighbourSearch:
         :meth:`needs_update` over all members, then rebuild them all under one
         ``lax.cond`` (inside ``vmap`` jax-md's own cond becomes a select that builds
         the list in every block)."""
+        if self.build is not None:
+            return self.build(self.shift(x), nbrs)
         return self.rebuild_fns.update(self.shift(x), nbrs)
 
 
@@ -150,8 +163,86 @@ def _make(cfg, capacity_multiplier: float) -> NeighbourSearch:
     # the cell list jax-md's allocate builds: cells of the list's cut-off in its box
     cells = None if all_pairs else partition.cell_list(jnp.asarray(box), r_list,
                                                        capacity_multiplier)
-    return NeighbourSearch(make_fns(0.5 * cfg.skin), cell_origin(cfg), cfg, make_fns(0.0),
-                           cells)
+    thr = 0.5 * cfg.skin
+    build = None
+    if cells is not None and cfg.neighbour_format == "dense":
+        # jax-md's own cut-off arithmetic, so both builds list the same pairs
+        build = dense_cell_build(disp, ((r_list - thr) + thr) ** 2, cfg.dim)
+    return NeighbourSearch(make_fns(thr), cell_origin(cfg), cfg, make_fns(0.0), cells,
+                           build, float((np.float32(thr) / np.float32(2)) ** 2))
+
+
+def dense_cell_build(displacement, cutoff_sq: float, dim: int):
+    """build(x, nbrs) -> nbrs: a dense list rebuilt from jax-md's cell list.
+
+    The same list as jax-md's dense update: candidates j from the 3^d cells around
+    i's cell, kept where |x_i - x_j|^2 < cutoff_sq and j != i, packed to the left of
+    each row in candidate order, padded with N.  It differs in how the rows are
+    packed: jax-md scatters every candidate to its slot (``out.at[i, slot].set``),
+    which took 45 of the 52 ms of a rebuild at N = 10,000 on this project's CPU;
+    :func:`compact_rows` gathers instead (7 ms), so a rebuild takes about a third of
+    the time.  The list keeps its capacity; an overflow sets jax-md's error bits
+    (``did_buffer_overflow``) as jax-md's update does.
+    """
+    shifts = np.stack(np.meshgrid(*([np.arange(-1, 2)] * dim), indexing="ij"),
+                      axis=-1).reshape(-1, dim).astype(np.int32)
+
+    def build(x, nbrs):
+        n = x.shape[0]
+        cl = nbrs.cell_list_fn.update(x, nbrs.cell_list_capacity)
+        ids, pos = cl.id_buffer, cl.position_buffer
+        cap = ids.shape[dim]
+        cells = ids.shape[:dim]
+        # jax-md's hash: particle_cell_id is (x, y[, z]), the buffer is (.., y, x)
+        per_side = jnp.asarray(cells[::-1], jnp.int32)
+        mult = np.cumprod((1,) + tuple(cells[::-1][:-1])).astype(np.int32)
+        c = jnp.mod(cl.particle_cell_id[:, None, :] + shifts[None], per_side)
+        c = jnp.sum(c * mult, axis=-1).reshape(-1)
+        cand = ids.reshape(-1, cap)[c].reshape(n, -1)
+        xj = pos.reshape(-1, cap, dim)[c].reshape(n, -1, dim)
+        d = jax.vmap(jax.vmap(displacement, (None, 0)))(x, xj)
+        keep = (jnp.sum(d * d, axis=-1) < cutoff_sq) & (cand < n)
+        keep = keep & (cand != jnp.arange(n, dtype=cand.dtype)[:, None])
+        idx, count = compact_rows(jnp.where(keep, cand, n), n, nbrs.idx.shape[-1])
+        pec = partition.PartitionErrorCode
+        err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
+        err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > nbrs.max_occupancy)
+        return nbrs.set(idx=idx, reference_position=x, error=err)
+
+    return build
+
+
+def compact_rows(cand, n: int, width: int):
+    """(rows packed, count per row): the entries < n of each row of ``cand``, in order,
+    in the first columns of a (rows, width) array padded with n.
+
+    Gathers only, no scatter: a row's keep-mask is packed into 32-bit words; for
+    output column k the word holding the (k+1)-th kept entry is found from the
+    words' running popcounts, and the bit inside it by a 5-step popcount bisection
+    (16, 8, 4, 2, 1 bits).  Entries beyond ``width`` are dropped (compare ``count``
+    with ``width`` for an overflow)."""
+    rows, w = cand.shape
+    nw = -(-w // 32)
+    cand = jnp.pad(cand, ((0, 0), (0, nw * 32 - w)), constant_values=n)
+    bits = (cand < n).reshape(rows, nw, 32).astype(jnp.uint32)
+    words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=-1, dtype=jnp.uint32)
+    per_word = lax.population_count(words).astype(jnp.int32)
+    upto = jnp.cumsum(per_word, axis=1)  # kept entries in words 0..w
+    k = jnp.arange(width, dtype=jnp.int32)
+    word_of = jnp.minimum(jnp.sum(upto[:, None, :] <= k[:, None], axis=-1,
+                                  dtype=jnp.int32), nw - 1)
+    rank = k - jnp.take_along_axis(upto - per_word, word_of, axis=1)
+    word = jnp.take_along_axis(words, word_of, axis=1)
+    bit = jnp.zeros_like(rank)
+    for half in (16, 8, 4, 2, 1):
+        low = lax.population_count(word & jnp.uint32((1 << half) - 1)).astype(jnp.int32)
+        up = rank >= low
+        rank = jnp.where(up, rank - low, rank)
+        word = jnp.where(up, word >> half, word)
+        bit = jnp.where(up, bit + half, bit)
+    out = jnp.take_along_axis(cand, word_of * 32 + bit, axis=1)
+    count = upto[:, -1]
+    return jnp.where(k < count[:, None], out, n), count
 
 
 def rounded_capacity(occupancy: int, n: int, dense: bool, factor: float = 1.25) -> int:

@@ -106,3 +106,55 @@ def test_narrow_box_warns_all_pairs():
     assert not neighbours.uses_cell_list(cfg)
     with pytest.warns(RuntimeWarning, match="all pairs"):
         neighbours.make(cfg)
+
+
+def test_compact_rows_packs_kept_entries_in_order():
+    """compact_rows against a plain loop: rows of random density (none, all, widths
+    below and above the count, a row width that is not a multiple of 32)."""
+    rng = np.random.default_rng(11)
+    n = 1000
+    for w, width in [(75, 20), (75, 80), (279, 75), (32, 32), (5, 9)]:
+        dens = rng.uniform(0, 1, (40, 1))
+        dens[0], dens[1] = 0.0, 1.0
+        cand = np.where(rng.uniform(0, 1, (40, w)) < dens,
+                        rng.integers(0, n, (40, w)), n).astype(np.int32)
+        got, count = neighbours.compact_rows(jnp.asarray(cand), n, width)
+        for row, g, c in zip(cand, np.asarray(got), np.asarray(count)):
+            kept = row[row < n]
+            assert c == len(kept)
+            want = np.full(width, n)
+            want[:min(width, len(kept))] = kept[:width]
+            np.testing.assert_array_equal(g, want)
+
+
+@pytest.mark.parametrize("dim,periodic,x64", [(2, (True, True), False), (2, (False, True), True),
+                                              (3, (False, True, False), False)])
+def test_dense_build_is_jax_mds_update(dim, periodic, x64):
+    """The dense cell-list rebuild (neighbours.dense_cell_build) gives jax-md's own dense
+    update bit for bit: the same rows in the same order, the same error bits, also when
+    the neighbour list or the cell list overflows."""
+    import jax
+    rng = np.random.default_rng(5 + dim)
+    n = 500
+    cfg = cfg_for(dim=dim, lo=0.0, hi=1.0, h=0.05 if dim == 2 else 0.08, periodic=periodic,
+                  neighbour_format="dense", skin=0.02,
+                  dtype="float64" if x64 else "float32")
+    dt = jnp.float64 if x64 else jnp.float32
+    x = jnp.asarray(rng.uniform(0, 1, (n, dim)), dt)
+    search = neighbours.make(cfg, warn=False)
+    assert search.build is not None
+    nbrs = search.allocate(x)
+    jaxmd = jax.jit(lambda x, nb: search.rebuild_fns.update(search.shift(x), nb))
+    ours = jax.jit(search.rebuild)
+    moved = x + jnp.asarray(rng.uniform(-1, 1, x.shape) * 0.01, dt)
+    tight = nbrs.set(idx=nbrs.idx[:, :6], max_occupancy=6)
+    squeezed = 0.5 * x  # 4x the particles per cell: the cell list overflows
+    codes = set()
+    for pos, nb in [(moved, nbrs), (moved, tight), (squeezed, nbrs)]:
+        a, b = jaxmd(pos, nb), ours(pos, nb)
+        np.testing.assert_array_equal(np.asarray(b.idx), np.asarray(a.idx))
+        np.testing.assert_array_equal(np.asarray(b.reference_position),
+                                      np.asarray(a.reference_position))
+        assert int(b.error.code) == int(a.error.code)
+        codes.add(int(a.error.code))
+    assert codes >= {0, 1} and any(c & 2 for c in codes)  # clean, list, cell overflow
