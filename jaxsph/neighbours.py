@@ -74,7 +74,7 @@ class NeighbourSearch:
     cfg: object
     rebuild_fns: object = None  # the same cut-off with dr_threshold = 0 (always rebuilds)
     cell_list_fns: object = None  # the one cell list every allocation carries (see allocate)
-    build: object = None  # build(x_shifted, nbrs) -> nbrs: the dense cell-list rebuild
+    build: object = None  # build(x_shifted, nbrs) -> nbrs: the dense rebuild
     threshold_sq: float = 0.0  # (skin/4)^2: update rebuilds past this squared move
 
     def shift(self, x):
@@ -165,47 +165,60 @@ def _make(cfg, capacity_multiplier: float) -> NeighbourSearch:
                                                        capacity_multiplier)
     thr = 0.5 * cfg.skin
     build = None
-    if cells is not None and cfg.neighbour_format == "dense":
+    if cfg.neighbour_format == "dense":
         # jax-md's own cut-off arithmetic, so both builds list the same pairs
-        build = dense_cell_build(disp, ((r_list - thr) + thr) ** 2, cfg.dim)
+        build = dense_build(disp, ((r_list - thr) + thr) ** 2, cfg.dim, cells is not None)
     return NeighbourSearch(make_fns(thr), cell_origin(cfg), cfg, make_fns(0.0), cells,
                            build, float((np.float32(thr) / np.float32(2)) ** 2))
 
 
-def dense_cell_build(displacement, cutoff_sq: float, dim: int):
-    """build(x, nbrs) -> nbrs: a dense list rebuilt from jax-md's cell list.
+def dense_build(displacement, cutoff_sq: float, dim: int, cells: bool = True):
+    """build(x, nbrs) -> nbrs: a dense list rebuilt as jax-md's dense update builds it.
 
-    The same list as jax-md's dense update: candidates j from the 3^d cells around
-    i's cell, kept where |x_i - x_j|^2 < cutoff_sq and j != i, packed to the left of
-    each row in candidate order, padded with N.  It differs in how the rows are
-    packed: jax-md scatters every candidate to its slot (``out.at[i, slot].set``),
-    which took 45 of the 52 ms of a rebuild at N = 10,000 on this project's CPU;
-    :func:`compact_rows` gathers instead (7 ms), so a rebuild takes about a third of
-    the time.  The list keeps its capacity; an overflow sets jax-md's error bits
+    Candidates j are the particles in the 3^d cells around i's cell (jax-md's cell
+    list, ``cells=True``) or all particles (``cells=False``, jax-md's all-pairs list);
+    they are kept where |x_i - x_j|^2 < cutoff_sq and j != i, packed to the left of
+    each row in candidate order and padded with N: jax-md's list, bit for bit.  Only
+    the packing differs: jax-md scatters every candidate to its slot
+    (``out.at[i, slot].set``), which took 45 of the 52 ms of a rebuild at
+    N = 10,000 on this project's CPU; :func:`compact_rows` gathers instead (7 ms).
+    The list keeps its capacity; an overflow sets jax-md's error bits
     (``did_buffer_overflow``) as jax-md's update does.
     """
     shifts = np.stack(np.meshgrid(*([np.arange(-1, 2)] * dim), indexing="ij"),
                       axis=-1).reshape(-1, dim).astype(np.int32)
+    pec = partition.PartitionErrorCode
 
-    def build(x, nbrs):
+    def cell_candidates(x, nbrs):
         n = x.shape[0]
         cl = nbrs.cell_list_fn.update(x, nbrs.cell_list_capacity)
         ids, pos = cl.id_buffer, cl.position_buffer
         cap = ids.shape[dim]
-        cells = ids.shape[:dim]
+        per_axis = ids.shape[:dim]
         # jax-md's hash: particle_cell_id is (x, y[, z]), the buffer is (.., y, x)
-        per_side = jnp.asarray(cells[::-1], jnp.int32)
-        mult = np.cumprod((1,) + tuple(cells[::-1][:-1])).astype(np.int32)
+        per_side = jnp.asarray(per_axis[::-1], jnp.int32)
+        mult = np.cumprod((1,) + tuple(per_axis[::-1][:-1])).astype(np.int32)
         c = jnp.mod(cl.particle_cell_id[:, None, :] + shifts[None], per_side)
         c = jnp.sum(c * mult, axis=-1).reshape(-1)
         cand = ids.reshape(-1, cap)[c].reshape(n, -1)
         xj = pos.reshape(-1, cap, dim)[c].reshape(n, -1, dim)
+        err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
+        return cand, xj, err
+
+    def all_candidates(x, nbrs):
+        n = x.shape[0]
+        return (jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (n, n)),
+                jnp.broadcast_to(x, (n,) + x.shape), nbrs.error)
+
+    candidates = cell_candidates if cells else all_candidates
+
+    def build(x, nbrs):
+        n = x.shape[0]
+        cand, xj, err = candidates(x, nbrs)
         d = jax.vmap(jax.vmap(displacement, (None, 0)))(x, xj)
         keep = (jnp.sum(d * d, axis=-1) < cutoff_sq) & (cand < n)
         keep = keep & (cand != jnp.arange(n, dtype=cand.dtype)[:, None])
         idx, count = compact_rows(jnp.where(keep, cand, n), n, nbrs.idx.shape[-1])
-        pec = partition.PartitionErrorCode
-        err = nbrs.error.update(pec.CELL_LIST_OVERFLOW, cl.did_buffer_overflow)
         err = err.update(pec.NEIGHBOR_LIST_OVERFLOW, jnp.max(count) > nbrs.max_occupancy)
         return nbrs.set(idx=idx, reference_position=x, error=err)
 

@@ -127,18 +127,22 @@ def test_compact_rows_packs_kept_entries_in_order():
             np.testing.assert_array_equal(g, want)
 
 
-@pytest.mark.parametrize("dim,periodic,x64", [(2, (True, True), False), (2, (False, True), True),
-                                              (3, (False, True, False), False)])
-def test_dense_build_is_jax_mds_update(dim, periodic, x64):
-    """The dense cell-list rebuild (neighbours.dense_cell_build) gives jax-md's own dense
-    update bit for bit: the same rows in the same order, the same error bits, also when
-    the neighbour list or the cell list overflows."""
+@pytest.mark.parametrize("dim,periodic,x64,h", [
+    (2, (True, True), False, 0.05), (2, (False, True), True, 0.05),
+    (3, (False, True, False), False, 0.08),
+    (1, (False,), True, 0.01), (2, (True, False), False, 0.2)])  # the last two: all pairs
+def test_dense_build_is_jax_mds_update(dim, periodic, x64, h):
+    """The dense rebuild (neighbours.dense_build) gives jax-md's own dense update bit for
+    bit: the same rows in the same order, the same error bits, also when the neighbour
+    list or the cell list overflows; with a cell list and with all pairs."""
     import jax
     rng = np.random.default_rng(5 + dim)
     n = 500
-    cfg = cfg_for(dim=dim, lo=0.0, hi=1.0, h=0.05 if dim == 2 else 0.08, periodic=periodic,
+    cfg = cfg_for(dim=dim, lo=0.0, hi=1.0, h=h, periodic=periodic,
                   neighbour_format="dense", skin=0.02,
                   dtype="float64" if x64 else "float32")
+    cells = neighbours.uses_cell_list(cfg) and dim > 1
+    assert cells == (dim > 1 and h < 0.1)
     dt = jnp.float64 if x64 else jnp.float32
     x = jnp.asarray(rng.uniform(0, 1, (n, dim)), dt)
     search = neighbours.make(cfg, warn=False)
@@ -157,4 +161,5 @@ def test_dense_build_is_jax_mds_update(dim, periodic, x64):
                                       np.asarray(a.reference_position))
         assert int(b.error.code) == int(a.error.code)
         codes.add(int(a.error.code))
-    assert codes >= {0, 1} and any(c & 2 for c in codes)  # clean, list, cell overflow
+    assert codes >= {0, 1}  # a clean list and a list overflow
+    assert any(c & 2 for c in codes) == cells  # the cell list's overflow
