@@ -155,7 +155,8 @@ def test_dense_build_is_jax_mds_update(dim, periodic, x64, h):
     squeezed = 0.5 * x  # 4x the particles per cell: the cell list overflows
     codes = set()
     for pos, nb in [(moved, nbrs), (moved, tight), (squeezed, nbrs)]:
-        a, b = jaxmd(pos, nb), ours(pos, nb)
+        with neighbours.quiet():  # jax-md's int64 -> int32 scatter warning under x64
+            a, b = jaxmd(pos, nb), ours(pos, nb)
         np.testing.assert_array_equal(np.asarray(b.idx), np.asarray(a.idx))
         np.testing.assert_array_equal(np.asarray(b.reference_position),
                                       np.asarray(a.reference_position))
