@@ -255,6 +255,8 @@ def config_mismatch(file_config: str, scene_config: str) -> str | None:
                                                      k[0] == "resolved", k)):
         if k in _IGNORED_ON_RESUME or a.get(k) == b.get(k):
             continue
+        if k == ("time", "dt") and _same_dt(a.get(k), b.get(k)):
+            continue  # another t_end can round t_end / n_frames differently (an ulp)
         if k == ("eos", "c0") and k not in b:  # files before 12-18 gave gases a c0 they
             continue                           # never read; the run is the same
 
@@ -264,8 +266,32 @@ def config_mismatch(file_config: str, scene_config: str) -> str | None:
     return None
 
 
+def _same_dt(a, b) -> bool:
+    """dt within a relative 1e-12: t_frame = t_end / n_frames, so extending a run with
+    another t_end (0.45 / 9 against 0.3 / 6) can move dt by an ulp; the resumed part
+    then runs with the file's dt (:func:`_with_file_dt`)."""
+    return (isinstance(a, float) and isinstance(b, float)
+            and abs(a - b) <= 1e-12 * max(abs(a), abs(b)))
+
+
+def _with_file_dt(sc, config: str):
+    """The scene with the dt (and frame length) of the file it resumes, so the resumed
+    steps are the ones the first run would have taken."""
+    import dataclasses
+    import tomllib
+    dt = float(tomllib.loads(config)["time"]["dt"])
+    if dt == sc.dt:
+        return sc
+    import jax.numpy as jnp
+    old = sc.params.dt
+    return dataclasses.replace(sc, dt=dt, t_frame=dt * sc.steps_per_frame,
+                               params=dataclasses.replace(
+                                   sc.params, dt=jnp.asarray(dt, jnp.asarray(old).dtype)))
+
+
 def _resume_plan(sc, path):
-    """(checkpoint, frames left) for ``--resume path``, or raise ValueError('why')."""
+    """(checkpoint, frames left, the scene with the file's dt) for ``--resume path``, or
+    raise ValueError('why')."""
     import numpy as np
 
     from .output import read_checkpoint
@@ -287,11 +313,12 @@ def _resume_plan(sc, path):
             and np.array_equal(kind, np.asarray(sc.state.kind))):
         raise ValueError("the particle masses or kinds differ from the scene's")
     ck = read_checkpoint(path)
+    sc = _with_file_dt(sc, config)
     done = ck["frames"] - 1
     if ck["step"] != done * sc.steps_per_frame or steps[0] != 0:
         raise ValueError(f"frame steps {steps[0]}..{ck['step']} do not match "
                          f"{sc.steps_per_frame} steps per frame from step 0")
-    return ck, sc.n_frames - done
+    return ck, sc.n_frames - done, sc
 
 
 def _checkpoint_payload(sim):
@@ -307,7 +334,9 @@ def _resume_dict(ck):
             "nbrs": {k[5:]: v for k, v in arrays.items() if k.startswith("nbrs.")},
             "step": ck["step"], **{k: attrs[k] for k in
                                    ("rebuild_every", "capacity_multiplier",
-                                    "cell_list_capacity")}}
+                                    "cell_list_capacity")},
+            # files written before the clumping bound's reference was kept lack it
+            "initial_occupancy": int(attrs.get("initial_occupancy", -1))}
 
 
 def _run(sc, args, t0, exit_at_once=False) -> int:
@@ -325,7 +354,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         if args.out and os.path.abspath(args.out) != os.path.abspath(out):
             return _err(f"{out}: --resume appends to its file; --out {args.out} differs")
         try:
-            ck, n_left = _resume_plan(sc, out)
+            ck, n_left, sc = _resume_plan(sc, out)
         except ValueError as e:
             return _err(f"{out}: cannot resume: {e}")
         if n_left <= 0:

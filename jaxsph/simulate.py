@@ -446,13 +446,15 @@ class Simulation:
             self.nbrs = self._restore_nbrs(resume)
         self.stats.capacity = int(self.nbrs.idx.shape[-1])
         # the reference of the clumping bound: the list's need at the start (dense: the
-        # fullest row; sparse: all pairs); on a resume, the resumed list's (the file does
-        # not keep the first frame's), so a resumed run allows the growth anew
+        # fullest row; sparse: all pairs), carried over by a resume (files written before
+        # it was kept: the resumed list's need, so such a resume allows the growth anew)
         if max_neighbour_growth is None:
             max_neighbour_growth = MAX_NEIGHBOUR_GROWTH[
                 "liquid" if cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE else "gas"]
         self.max_neighbour_growth = float(max_neighbour_growth)
-        self.initial_occupancy = max(1, neighbours.occupancy(self.nbrs, n))
+        kept = -1 if resume is None else int(resume.get("initial_occupancy", -1))
+        self.initial_occupancy = (kept if kept > 0 else
+                                  max(1, neighbours.occupancy(self.nbrs, n)))
         self._frame_reallocs = 0  # re-allocations of the frame in progress
         with neighbours.quiet():
             self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
@@ -474,14 +476,16 @@ class Simulation:
         leapfrog rates, the lagged density behind variable h, ...), the neighbour list
         as built (indices, reference positions, capacities: a fresh build would sum the
         same pairs in another order) and the run-time choices (rebuild interval,
-        capacity multiplier), plus the step reached.  Plain NumPy / Python values."""
+        capacity multiplier, the initial need the clumping bound is measured from), plus
+        the step reached.  Plain NumPy / Python values."""
         cl = self.nbrs.cell_list_capacity
         return {"carry": carry_arrays(self.carry),
                 "nbrs": {"idx": np.asarray(self.nbrs.idx),
                          "reference_position": np.asarray(self.nbrs.reference_position)},
                 "rebuild_every": int(self.cfg.rebuild_every),
                 "capacity_multiplier": float(self._cap_mult),
-                "cell_list_capacity": -1 if cl is None else int(cl)}
+                "cell_list_capacity": -1 if cl is None else int(cl),
+                "initial_occupancy": int(self.initial_occupancy)}
 
     def _restore_nbrs(self, resume):
         ref = np.asarray(resume["nbrs"]["reference_position"])

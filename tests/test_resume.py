@@ -104,6 +104,30 @@ def test_resume_extends_a_finished_run_bitwise(tmp_path, uninterrupted):
         assert a.attrs["config"] == b.attrs["config"] and "t_end = 0.02" in a.attrs["config"]
 
 
+def test_resume_to_a_t_end_that_rounds_dt_differently(tmp_path, capsys):
+    """t_frame = t_end / n_frames: 0.006 / 2 is 0.003 but 0.009 / 3 is 0.0029999999999999996,
+    so extending a Sod run from 0.006 to 0.009 moved dt by an ulp, and the resume was
+    refused ("written for another scene: time.dt"). It now goes on with the file's own
+    dt: frames at 0.003, 0.006, 0.009 (to the ulp) and the same solution, to round-off, as
+    one run to 0.009."""
+    every = ["--set", "time.output_every=0.003"]
+    part, whole = str(tmp_path / "part.h5"), str(tmp_path / "whole.h5")
+    assert main(["run", SOD, "--out", part, "--quiet", "--t-end", "0.006", *every]) == 0
+    assert main(["run", SOD, "--resume", part, "--quiet", "--t-end", "0.009", *every]) == 0, \
+        capsys.readouterr().err
+    assert main(["run", SOD, "--out", whole, "--quiet", "--t-end", "0.009", *every]) == 0
+    a, b = output.read(part), output.read(whole)
+    import tomllib
+    with h5py.File(part) as f:
+        dt = tomllib.loads(f.attrs["config"])["time"]["dt"]
+        steps = f["step"][()]
+    assert 0.009 / 3 != 0.003 and dt * steps[1] == pytest.approx(0.003, rel=1e-15)
+    np.testing.assert_array_equal(a["time"], steps * dt)  # the first run's dt throughout
+    np.testing.assert_allclose(a["time"], b["time"], rtol=1e-14)
+    for k in ("position", "velocity", "density"):
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
 def test_resume_refuses_another_scene(tmp_path, capsys, uninterrupted):
     part = str(tmp_path / "tg.h5")
     with open(uninterrupted("tg_2d"), "rb") as src, open(part, "wb") as dst:

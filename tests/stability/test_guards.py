@@ -398,3 +398,31 @@ def test_the_growth_bound_is_a_scene_key(tmp_path, capsys):
     path.write_text(text.replace("max_neighbour_growth = 2.0", "max_neighbour_growth = 0.5"))
     assert main(["info", str(path)]) == 2
     assert "guards.max_neighbour_growth: 0.5 is below 1" in capsys.readouterr().err
+
+
+def test_a_resumed_run_keeps_the_growth_bounds_reference(tmp_path, capsys):
+    """The clumping bound is measured from the first frame's need, also across a resume:
+    the collapse run to t = 0.3 under a bound of 3x (it needs 2.5x there), then resumed
+    to t = 0.45, stops at the same step, with the same reference (24), as the
+    uninterrupted run to t = 0.45.  Before the checkpoint kept the reference, the resume
+    measured it from the resumed list (60) and allowed 3x that."""
+    from jaxsph.cli import main
+    text = COLLAPSE.format(t_end=0.3, fmt="dense", dt="0.002", every="0.05").replace(
+        "density_range = []", "density_range = []\nmax_neighbour_growth = 3.0")
+    path = tmp_path / "collapse.toml"
+    path.write_text(text)
+
+    def stop(argv):
+        rc = main(argv + ["--quiet"])
+        err = capsys.readouterr().err
+        m = re.search(r"run stopped at step (\d+) .*the largest initial count \((\d+)\); "
+                      r"the capacity is at its ceiling, 3x", err, re.S)
+        assert rc != 0 and m, err
+        return int(m.group(1)), int(m.group(2))
+
+    whole = stop(["run", str(path), "--out", str(tmp_path / "whole.h5"), "--t-end", "0.45"])
+    part = tmp_path / "part.h5"
+    assert main(["run", str(path), "--out", str(part), "--quiet"]) == 0
+    capsys.readouterr()
+    assert stop(["run", str(path), "--resume", str(part), "--t-end", "0.45"]) == whole
+    assert whole[1] == 24
