@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxsph import dependence, neighbours, simulate, timestep, walls
+from jaxsph import dependence, eos, neighbours, simulate, timestep, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
 from jaxsph.state import domain_error
 
@@ -260,15 +260,17 @@ def _relist_fn(search):
     return jax.jit(lambda x, nb: jax.lax.map(lambda a: search.rebuild(*a), (x, nb)))
 
 
-def _relist(search, x, cap: int):
+def _relist(search, x, cap: int, most: int | None = None):
     """Fresh lists for all members (positions ``x``, (M, N, d)) in one shared capacity:
-    at least ``cap`` and 1.5x member 0's occupancy now (a Simulation's rule)."""
+    at least ``cap`` and 1.5x member 0's occupancy now (a Simulation's rule), at most
+    ``most`` (the growth ceiling)."""
     n = x.shape[1]
     with neighbours.quiet():
         tmpl = search.allocate(np.asarray(x[0]))
         room = neighbours.rounded_capacity(neighbours.occupancy(tmpl, n), n,
                                            search.cfg.neighbour_format == "dense", 1.5)
         c = max(cap, room)  # jax-md's own allocation may hold more (its cells' room)
+        c = c if most is None else max(cap, min(c, most))
         tmpl = neighbours.with_capacity(tmpl, c, n)
         c = min(c, tmpl.idx.shape[-1])
         tmpl = tmpl.set(idx=tmpl.idx[..., :c], max_occupancy=c)
@@ -351,11 +353,18 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     compile_s = time.perf_counter() - t0
     say = log or (lambda msg: None)
     reallocations = 0
+    # the clumping bound of a Simulation (guards.max_neighbour_growth, else the EOS's
+    # default): the shared capacity grows to that many times the initial need and no
+    # further; members that need more are flagged (the others run on)
+    growth = sc.max_neighbour_growth or simulate.MAX_NEIGHBOUR_GROWTH[
+        "liquid" if cfg.eos in eos.WEAKLY_COMPRESSIBLE else "gas"]
+    need0 = max(1, neighbours.occupancy(nbrs, st0.n))
+    ceiling = max(int(growth * need0), int(nbrs.idx.shape[-1]))
 
     def rebuilt(cfg_new, mult_new, cap_new):
         """Search, member lists and compiled frame for a grown list or shorter blocks."""
         srch = neighbours.make(cfg_new, warn=False, capacity_multiplier=mult_new)
-        nb = put(_relist(srch, carry.state.x, cap_new))
+        nb = put(_relist(srch, carry.state.x, cap_new, max(ceiling, cap_new)))
         _, fr, _ = _programs(cfg_new, srch, spf // cfg_new.rebuild_every, observable,
                              batch, tuple(devices))
         with neighbours.quiet():
@@ -375,18 +384,24 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             c1, nb1, f, w, s = vframe(carry, nbb, prm_b, k * spf)
         f = np.asarray(f)
         cap = nbb.idx.shape[-1]
-        if np.any(f & OVERFLOW) and reallocations < MAX_REALLOCATIONS:
-            # every member's list from the frame's start, 1.5x the capacity and the cells'
-            # room (a cell-list overflow is an overflow too); then the frame again
+        if np.any(f & OVERFLOW) and reallocations < MAX_REALLOCATIONS and (
+                cap < ceiling or neighbours.cell_list_overflowed(nb1)):
+            # every member's list from the frame's start, 1.5x the capacity (at most the
+            # ceiling) and the cells' room (a cell-list overflow is an overflow too);
+            # then the frame again
             reallocations += 1
             mult *= 1.5
-            search, nbb, vframe = rebuilt(cfg, mult, int(np.ceil(1.5 * cap)))
+            search, nbb, vframe = rebuilt(cfg, mult, min(int(np.ceil(1.5 * cap)),
+                                                         max(ceiling, cap)))
             say(f"sweep: a member's neighbour list overflowed in frame {k + 1} (capacity "
                 f"{cap}); running it again with capacity {nbb.idx.shape[-1]}")
             continue
         if np.any(f & OVERFLOW) and not np.any(flags & OVERFLOW):  # said once
-            say(f"sweep: neighbour lists still overflow after {reallocations} "
-                f"re-allocations (particles clumping?); the members concerned are flagged")
+            why = (f"the capacity {cap} is at its ceiling, {growth:g}x the initial need "
+                   f"({need0}; guards.max_neighbour_growth)" if cap >= ceiling else
+                   f"{reallocations} re-allocations")
+            say(f"sweep: neighbour lists still overflow after {why} (particles "
+                f"clumping?); the members concerned are flagged")
         if np.any(f & SKIN) and cfg.rebuild_every > 1:
             new_k = simulate.shorter_blocks(cfg.rebuild_every, spf)
             say(f"sweep: a particle moved more than skin/2 within a block of "

@@ -33,6 +33,7 @@ from .pairs import displacement_fn
 
 __all__ = ["NeighbourSearch", "cutoff", "make", "with_capacity", "allocate_with_room",
            "uses_cell_list", "fit_capacity", "row_counts", "overflow_kind",
+           "cell_list_overflowed",
            "CAPACITY_STEP"]
 
 #: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
@@ -325,6 +326,12 @@ def row_counts(nbrs, n: int) -> np.ndarray:
     if nbrs.format == partition.NeighborListFormat.Dense:
         return np.sum(idx < n, axis=1)
     return np.bincount(idx[0][idx[0] < n], minlength=n)[:n]
+
+
+def cell_list_overflowed(nbrs) -> bool:
+    """Did the cell list behind ``nbrs`` (one list, or a batch of them) run out of room?"""
+    code = np.asarray(nbrs.error.code)
+    return bool(np.any(code & int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)))
 
 
 def overflow_kind(nbrs) -> str:

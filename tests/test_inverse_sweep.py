@@ -10,7 +10,7 @@ import pytest
 from inverse import sweep
 from jaxsph.cli import main
 from jaxsph.scene import load
-from jaxsph.simulate import Simulation
+from jaxsph.simulate import OVERFLOW, Simulation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
@@ -115,6 +115,25 @@ def test_an_overflowing_list_grows_and_the_frame_runs_again():
     assert r.flags.tolist() == [0, 0]
     for i, a in enumerate(alphas):
         assert r.summary[i] == pytest.approx(_simulation_ke(sc, alpha=a), rel=1e-10)
+
+
+def test_a_collapsing_member_is_flagged_at_the_growth_ceiling():
+    """The collapsing patch of the guard tests (c0 = 0.05) beside one that pressure
+    holds (c0 = 0.3), to t = 0.8: the shared capacity grows to 4x the initial need (24)
+    and no further, the collapsing member is flagged as overflowing and the other runs
+    on, as its own Simulation does.  Before the ceiling, the list grew 6 times, to every
+    particle (400 a row), and the collapse was reported clean."""
+    sys.path.insert(0, os.path.join(ROOT, "tests"))
+    from stability.test_guards import COLLAPSE
+    from jaxsph.scene import loads
+    text = COLLAPSE.format(t_end=0.8, fmt="dense", dt="0.002", every="0.1")
+    sc = loads(text.replace("dim = 2", 'dim = 2\ndtype = "float64"'), file="collapse.toml")
+    msgs = []
+    r = sweep.run_sweep(sc, {"c0": np.array([0.05, 0.3])}, log=msgs.append)
+    assert r.flags.tolist() == [OVERFLOW, 0], msgs
+    assert r.capacity == 4 * 24 and r.reallocations <= 4, msgs
+    assert any("at its ceiling, 4x the initial need (24" in m for m in msgs), msgs
+    assert r.summary[1] == pytest.approx(_simulation_ke(sc, c0=0.3), rel=1e-10)
 
 
 def test_a_particle_past_half_the_skin_halves_the_blocks():
