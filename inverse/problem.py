@@ -35,6 +35,23 @@ __all__ = ["CalibrationError", "Problem", "load", "loads", "PARAM_NAMES", "read_
 PARAM_NAMES = tuple(f.name for f in dataclasses.fields(Params)
                     if f.name not in ("gravity", "dt"))
 SECTIONS = ("case", "parameters", "reference", "observable", "loss", "optimizer", "output")
+#: the keys each section reads ([parameters] holds parameter names, checked on their own)
+KEYS = {"case": ("file", "set", "t_end", "n_frames", "checkpoint"),
+        "reference": ("csv", "columns", "scale", "twin", "riemann"),
+        "observable": ("type", "field", "points", "times", "point", "floor", "band",
+                       "softness", "tau", "penalty", "origin"),
+        "loss": ("type", "scale", "delta"),
+        "optimizer": ("name", "learning_rate", "iterations", "rtol", "patience", "target",
+                      "gtol"),
+        "output": ("history",)}
+#: observable keys that only one kind of observable reads
+OBSERVABLE_KEYS = {"profile": ("points",), "probe": ("times", "point"),
+                   "front": ("times", "floor", "band", "softness", "tau", "penalty", "origin")}
+#: loss keys beyond ``type`` that each loss reads
+LOSS_KEYS = {"l2": ("scale",), "l1": ("scale",), "huber": ("scale", "delta")}
+PARAMETER_KEYS = ("initial", "lower", "upper", "perturb")
+#: the smallest dimension each observable field needs
+FIELD_DIM = {"vy": 2, "vz": 3}
 STATE_FIELDS = ("x", "v", "rho", "u")
 
 
@@ -108,6 +125,17 @@ def load(path, overrides: dict | None = None, sets=()) -> Problem:
     return loads(text, file=str(path), base=p.parent, overrides=overrides, sets=sets)
 
 
+def _check_keys(tbl, allowed, file, section):
+    """CalibrationError for the first key of ``tbl`` that is not in ``allowed``: a key the
+    loader never reads would be a setting that does nothing (a typo, most often)."""
+    if not isinstance(tbl, dict):
+        raise CalibrationError(f"must be a table, got {tbl!r}", file=file, key=section)
+    for k in tbl:
+        if k not in allowed:
+            raise CalibrationError(f"unknown key{suggest(k, allowed)}", file=file,
+                                   key=f"{section}.{k}")
+
+
 def _get(tbl, key, kind, default=..., *, file, section, positive=False):
     if key not in tbl:
         if default is ...:
@@ -148,6 +176,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     for k, v in (overrides or {}).items():  # e.g. {"optimizer.iterations": 5}
         sec, key = k.split(".", 1)
         raw.setdefault(sec, {})[key] = v
+    for sec, allowed in KEYS.items():
+        _check_keys(raw.get(sec, {}), allowed, file, sec)
     g = lambda sec, key, kind, default=..., **kw: _get(  # noqa: E731
         raw.get(sec, {}), key, kind, default, file=file, section=sec, **kw)
     iterations = g("optimizer", "iterations", int, 100)
@@ -188,6 +218,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         key = f"parameters.{name}"
         if not isinstance(spec, dict):
             spec = {"initial": spec}
+        _check_keys(spec, PARAMETER_KEYS, file, key)
         if name not in PARAM_NAMES and "perturb" not in spec:
             raise CalibrationError(f"unknown parameter{suggest(name, PARAM_NAMES)} (or give "
                                    f"perturb = {{field, shape}} for an initial-state "
@@ -249,12 +280,23 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     why = observables.front_problem(cfg) if kind == "front" else None
     if why:
         raise CalibrationError(why, file=file, key="observable.type")
+    only = {k for ks in OBSERVABLE_KEYS.values() for k in ks} - set(OBSERVABLE_KEYS[kind])
+    for k in otab:
+        if k in only:
+            users = [o for o, ks in OBSERVABLE_KEYS.items() if k in ks]
+            raise CalibrationError(f"a {kind} observable does not read {k!r} (only "
+                                   f"{' and '.join(users)} do)", file=file,
+                                   key=f"observable.{k}")
     fields = otab.get("field", "rho")
     fields = [fields] if isinstance(fields, str) else list(fields)
     for f in fields:
         if f not in observables.FIELDS:
             raise CalibrationError(f"unknown field {f!r}{suggest(f, observables.FIELDS)}",
                                    file=file, key="observable.field")
+        if cfg.dim < FIELD_DIM.get(f, 1):
+            raise CalibrationError(f"{f!r} needs a scene of at least {FIELD_DIM[f]} "
+                                   f"dimensions; this one is {cfg.dim}D", file=file,
+                                   key="observable.field")
 
     # ---- reference
     rtab = raw.get("reference", {})
@@ -299,11 +341,22 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
 
     truth = None
     if src == "twin":
+        if not isinstance(rtab["twin"], dict):
+            raise CalibrationError("give the twin's parameters as a table {name = value}",
+                                   file=file, key="reference.twin")
         truth = {k: float(v) for k, v in rtab["twin"].items()}
         for k in truth:
             if k not in theta0 and k not in PARAM_NAMES:
                 raise CalibrationError(f"unknown parameter{suggest(k, PARAM_NAMES)}",
                                        file=file, key=f"reference.twin.{k}")
+            why = k in PARAM_DOMAINS and domain_error(k, truth[k])
+            if why:
+                raise CalibrationError(why, file=file, key=f"reference.twin.{k}")
+        unread = dependence.not_read([k for k in truth if k not in theta0], cfg, st0, prm0,
+                                     model.nbrs.idx)
+        if unread:  # the twin would equal a run at the scene's own value
+            raise CalibrationError(dependence.explain(unread, cfg), file=file,
+                                   key="reference.twin")
         ref, flags = jax.jit(predict)({**theta0, **truth})
         if int(flags):
             raise CalibrationError(f"the twin run tripped guard flags {int(flags)}",
@@ -311,6 +364,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         values_ref = np.asarray(ref)
     elif src == "riemann":
         rs = rtab["riemann"]
+        _check_keys(rs, ("left", "right", "gamma", "x0"), file, "reference.riemann")
         sol = riemann_sample(tuple(rs["left"]), tuple(rs["right"]), coords_ref[:, 0],
                              model.scene.t_end, gamma=float(rs.get("gamma", 1.4)),
                              x0=float(rs.get("x0", 0.0)))
@@ -328,7 +382,15 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     if lname not in losses.LOSSES:
         raise CalibrationError(f"unknown loss {lname!r}{suggest(lname, losses.LOSSES)}",
                                file=file, key="loss.type")
-    lkw = {k: float(v) for k, v in ltab.items() if k != "type"}
+    lkw = {}
+    for k, v in ltab.items():
+        if k == "type":
+            continue
+        if k not in LOSS_KEYS[lname]:
+            raise CalibrationError(f"the {lname} loss has no {k!r} (it reads "
+                                   f"{', '.join(LOSS_KEYS[lname])})", file=file,
+                                   key=f"loss.{k}")
+        lkw[k] = _get(ltab, k, float, file=file, section="loss", positive=True)
     misfit = losses.get(lname, **lkw)
 
     def loss_fn(theta):

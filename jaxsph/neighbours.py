@@ -182,7 +182,9 @@ def dense_build(displacement, cutoff_sq: float, dim: int, cells: bool = True):
     each row in candidate order and padded with N: jax-md's list, bit for bit.  Only
     the packing differs: jax-md scatters every candidate to its slot
     (``out.at[i, slot].set``), which took 45 of the 52 ms of a rebuild at
-    N = 10,000 on this project's CPU; :func:`compact_rows` gathers instead (7 ms).
+    N = 10,000 on this project's CPU; :func:`compact_rows` gathers instead (7 ms).  Its
+    temporaries are smaller too: 119 against 426 MiB for the 3D dam break (23,868
+    particles; ``memory_analysis`` of the compiled rebuild).
     The list keeps its capacity; an overflow sets jax-md's error bits
     (``did_buffer_overflow``) as jax-md's update does.
     """

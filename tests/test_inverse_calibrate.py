@@ -163,6 +163,29 @@ BAD = [
      '[observable]\ntype = "front"\ntimes = { lo = 0.0, hi = 0.002, n = 3 }',
      "observable.type: the surge front needs a floor below the fluid (dim >= 2)"),
 ]
+#: settings the loader would not read (each did nothing before: a typo ran 100
+#: iterations, a bound was dropped, a probe took its points as times, vy read vx in 1D)
+TWIN_A = '[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 0.6 }\n'
+PTS = '[observable]\npoints = { lo = -0.4, hi = 0.4, n = 5 }\n'
+IGNORED = [
+    (TWIN_A + '[optimizer]\niteration = 2',
+     "optimizer.iteration: unknown key (did you mean 'iterations'?)"),
+    ('[parameters]\nalpha = { initial = 1.0, lowr = 0.05 }',
+     "parameters.alpha.lowr: unknown key (did you mean 'lower'?)"),
+    (TWIN_A + '[output]\nhistroy = "h.json"', "output.histroy: unknown key"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 0.6, c0 = 3.0 }\n'
+     + PTS,
+     "reference.twin: c0: not read by this scene's compiled step"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = -0.6 }\n' + PTS,
+     "reference.twin.alpha: alpha must be >= 0"),
+    (TWIN_A + '[observable]\nfield = ["rho", "vy"]\npoints = { lo = -0.4, hi = 0.4, n = 5 }',
+     "observable.field: 'vy' needs a scene of at least 2 dimensions; this one is 1D"),
+    (TWIN_A + '[observable]\ntype = "probe"\npoint = [0.0]\ntimes = { lo = 0.001, hi = 0.002, '
+     'n = 2 }\npoints = { lo = 0.001, hi = 0.002, n = 2 }',
+     "observable.points: a probe observable does not read 'points' (only profile do)"),
+    (TWIN_A + PTS + '[loss]\ntype = "huber"\ndelta = 0.0', "loss.delta: must be positive"),
+    (TWIN_A + PTS + '[loss]\ntype = "l2"\ndelta = 0.1', "loss.delta: the l2 loss has no 'delta'"),
+]
 #: a constant-h Taylor-Green scene: h_factor above h_max/dx (1.3) would miss pairs
 TG_BAD = [
     ('[parameters]\nh_factor = { initial = 1.4 }', "parameters.h_factor: initial: "
@@ -172,10 +195,12 @@ TG_BAD = [
 ]
 
 
-@pytest.mark.parametrize("body,message", BAD + TG_BAD,
+@pytest.mark.parametrize("body,message", BAD + TG_BAD + IGNORED,
                          ids=["name", "bounds", "csv", "unread", "negative_lower",
                               "negative_initial", "initial_on_limit", "front_1d", "h_initial",
-                              "h_upper"])
+                              "h_upper", "key_typo", "bound_typo", "output_typo",
+                              "twin_unread", "twin_negative", "vy_in_1d", "probe_points",
+                              "huber_delta", "l2_delta"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
     f = tmp_path / "c.toml"
     if "h_factor" in body:
