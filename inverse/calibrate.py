@@ -95,11 +95,14 @@ def _progress(log, every: int, seconds: float, budget: int):
 def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None,
               opt=None, iterations: int = 200, target: float = 0.0, rtol: float = 0.0,
               patience: int = 5, gtol: float = 0.0, log: Callable | None = None,
-              log_every: int = 10, log_seconds: float = 2.0) -> Fit:
+              log_every: int = 10, log_seconds: float = 2.0,
+              interrupted: Callable[[], bool] | None = None) -> Fit:
     """Minimise ``loss_fn(theta)[0]`` from ``theta0`` (see the module docstring).
 
     Progress goes to ``log``: iteration 0, every ``log_every``-th, any iteration that
-    ends ``log_seconds`` after the last line, and the last one."""
+    ends ``log_seconds`` after the last line, and the last one.  ``interrupted()`` is
+    asked after every iteration; when true the fit ends there (reason 'interrupted')
+    with the best iterate so far (``jaxsph calibrate`` on SIGINT / SIGTERM)."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, not {iterations}")
     names = list(theta0)
@@ -169,6 +172,9 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
             stall = 0
         prev = loss
         if k == iterations:
+            break
+        if interrupted is not None and interrupted():
+            reason = "interrupted"
             break
         z, state = upd(g, state, z, loss)
     if history:

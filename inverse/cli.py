@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 
 __all__ = ["add_parsers", "main"]
@@ -59,7 +60,7 @@ def _log(quiet):
 
 
 def _calibrate(args) -> int:
-    from jaxsph.cli import output_problem
+    from jaxsph.cli import output_problem, stop_requests
     from . import calibrate, problem
     log = _log(args.quiet)
     ov = {k: v for k, v in (("optimizer.iterations", args.iterations),
@@ -81,18 +82,27 @@ def _calibrate(args) -> int:
     log(f"jaxsph: calibrate {', '.join(pb.names)} on {pb.model.scene.name}: "
         f"{pb.model.n_steps} steps, {pb.model.scene.n_particles} particles, "
         f"{pb.optimizer} lr {pb.learning_rate}, up to {pb.iterations} iterations")
-    try:
-        fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
-                                  opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
-                                  iterations=pb.iterations, log=log, **pb.stop)
-    except ValueError as e:  # a start the fit could not move (next to its bound)
-        return _err(f"{args.calibration}: parameters.{e}")
-    print(calibrate.report(fit, reference=pb.truth, bounds=pb.bounds))
-    try:
-        _write_history(hist, fit, pb)
-    except OSError as e:
-        return _err(f"cannot write history {hist}: {e}")
-    log(f"jaxsph: history ({len(fit.history)} iterations) -> {hist}")
+    # SIGINT / SIGTERM end the fit after the iteration in progress, with its history and
+    # report (a second signal abandons it at once, as for jaxsph run)
+    with stop_requests() as stops:
+        try:
+            fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
+                                      opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
+                                      iterations=pb.iterations, log=log,
+                                      interrupted=lambda: bool(stops), **pb.stop)
+        except ValueError as e:  # a start the fit could not move (next to its bound)
+            return _err(f"{args.calibration}: parameters.{e}")
+        if stops:
+            log(f"\njaxsph: stopped by {signal.Signals(stops[0]).name} after iteration "
+                f"{fit.iterations}; writing the best iterate so far")
+        print(calibrate.report(fit, reference=pb.truth, bounds=pb.bounds))
+        try:
+            _write_history(hist, fit, pb)
+        except OSError as e:
+            return _err(f"cannot write history {hist}: {e}")
+        log(f"jaxsph: history ({len(fit.history)} iterations) -> {hist}")
+    if stops:
+        return 128 + int(stops[0])
     return 0 if fit.reason != "flags" else 1
 
 
@@ -114,7 +124,7 @@ def _write_history(path, fit, pb):
 
 
 def _sweep(args) -> int:
-    from jaxsph.cli import output_problem
+    from jaxsph.cli import output_problem, stop_requests
     from jaxsph.scene import SceneError, load
     from . import sweep
     log = _log(args.quiet)
@@ -133,15 +143,24 @@ def _sweep(args) -> int:
     m = len(next(iter(values.values())))
     log(f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} particles, "
         f"{sc.n_frames} frames x {sc.steps_per_frame} steps -> {out}")
-    try:
-        r = sweep.run_sweep(sc, values, observable=args.observable,
-                            member_batch=args.member_batch, log=log)
-    except sweep.SweepError as e:
-        return _err(str(e))
-    sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)
+    # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
+    # are written (a second signal abandons it at once)
+    with stop_requests() as stops:
+        try:
+            r = sweep.run_sweep(sc, values, observable=args.observable,
+                                member_batch=args.member_batch, log=log,
+                                interrupted=lambda: bool(stops))
+        except sweep.SweepError as e:
+            return _err(str(e))
+        sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)
     print(sweep.summary_table(r))
     grown = f", grown {r.reallocations} time(s)" if r.reallocations else ""
     log(f"jaxsph: {m} members on {r.devices} device(s), {r.member_batch} per vmapped batch, "
         f"neighbour capacity {r.capacity}{grown}: compile {r.compile_s:.2f} s, "
         f"run {r.run_s:.2f} s -> {out}")
+    if stops:
+        log(f"jaxsph: stopped by {signal.Signals(stops[0]).name} after frame "
+            f"{len(r.times) - 1} of {sc.n_frames} (t = {r.times[-1]:.6g}); the summary is "
+            f"at that time")
+        return 128 + int(stops[0])
     return 0

@@ -303,13 +303,15 @@ def check_observable(observable: str, cfg) -> None:
 
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.25, devices=None, keep_frames: bool = True,
-              member_batch: int = 0, log=None) -> SweepResult:
+              member_batch: int = 0, log=None, interrupted=None) -> SweepResult:
     """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays).
 
     ``capacity_factor``: neighbour capacity over the initial occupancy (grown by 1.5x
     and the frame run again when a member overflows).  ``member_batch``: members per
     vmapped batch on each device (batches run one after another in the same compiled
-    program); 0 picks :func:`member_batch_size`."""
+    program); 0 picks :func:`member_batch_size`.  ``interrupted()`` is asked after every
+    frame; when true the sweep ends there, with the frames done (``jaxsph sweep`` on
+    SIGINT / SIGTERM)."""
     import time
     check_observable(observable, sc.cfg)
     if member_batch < 0:
@@ -420,9 +422,12 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         k += 1
         say(f"sweep: frame {k}/{sc.n_frames}, {int(np.sum(flags[:m] != 0))} member(s) "
             f"flagged")
+        if interrupted is not None and interrupted() and k < sc.n_frames:
+            say(f"sweep: interrupted after frame {k}/{sc.n_frames}")
+            break
     run_s = time.perf_counter() - t1
     stacked = {k: np.stack([fr[k] for fr in frames], 1)[:m] for k in frames[0]} if frames else {}
-    times = np.arange(sc.n_frames + 1) * sc.t_frame
+    times = np.arange(k + 1) * sc.t_frame  # k < n_frames when interrupted
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
                        summary=summary[:m], observable=observable,

@@ -2,6 +2,7 @@
 losses, and calibration-file errors (one line, exit 2)."""
 import json
 import os
+import signal
 import subprocess
 import sys
 
@@ -316,3 +317,34 @@ def test_a_start_that_rounds_onto_its_bound_is_refused():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
                        env={**os.environ, "PYTHONPATH": ROOT, "JAX_ENABLE_X64": "0"})
     assert "too close to its bound for float32" in r.stdout, (r.stdout, r.stderr)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_the_fit_with_its_history_and_report(tmp_path, signum):
+    """Ctrl-C (or SIGTERM) during a long fit: the fit ends after the iteration in
+    progress, prints the report of the best iterate so far, writes the history (reason
+    'interrupted') and exits 128 + signal.  Before, it died with a KeyboardInterrupt
+    traceback (SIGTERM: silently) and no history, after 140 iterations in the audit."""
+    f = tmp_path / "c.toml"
+    f.write_text(f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
+                 f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n' + TWIN_A + PTS +
+                 '[optimizer]\niterations = 100000\n')
+    hist = tmp_path / "h.json"
+    p = subprocess.Popen([sys.executable, "-m", "jaxsph.cli", "calibrate", str(f),
+                          "--history", str(hist)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": ROOT})
+    lines = []
+    for line in p.stderr:  # wait for iteration 10's progress line, then signal
+        lines.append(line)
+        if line.startswith("iter   10/"):
+            p.send_signal(signum)
+            break
+    out, err = p.communicate(timeout=120)
+    err = "".join(lines) + err
+    assert p.returncode == 128 + signum, err
+    assert f"stopped by {signal.Signals(signum).name} after iteration" in err
+    assert "Traceback" not in err and "stop: interrupted" in out, err
+    h = json.loads(hist.read_text())
+    assert h["reason"] == "interrupted" and 10 <= h["iterations"] < 100000
+    assert len(h["history"]) == h["iterations"] + 1

@@ -1,5 +1,6 @@
 """Vmapped sweeps against sequential runs, per-member flags, HDF5 layout, sharding."""
 import os
+import signal
 import subprocess
 import sys
 
@@ -352,3 +353,33 @@ def test_cli_sweep_refuses_an_unwritable_output_before_it_runs(tmp_path):
                 *sum([["--set", s] for s in SMALL], []))
     assert r.returncode == 2 and r.stderr.splitlines() == [
         f"jaxsph: error: {out}: cannot write output: directory {out.parent} does not exist"]
+
+
+def test_a_signal_ends_the_sweep_with_the_frames_done(tmp_path):
+    """SIGINT during a 40-frame sweep: it ends after the frame in progress, writes the
+    file with the frames done (time, positions and summary at that frame) and exits 130.
+    Before, the audit's sweep died with a KeyboardInterrupt traceback after 5 of 10
+    frames, and no file."""
+    out = tmp_path / "s.h5"
+    p = subprocess.Popen([sys.executable, "-m", "jaxsph.cli", "sweep", SOD, "--param",
+                          "alpha=0.5:1.5:4", "--t-end", "0.2", "--set",
+                          "time.output_every=0.005", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": ROOT})
+    lines = []
+    for line in p.stderr:  # the first frame done, then the signal
+        lines.append(line)
+        if line.startswith("sweep: frame 1/40"):
+            p.send_signal(signal.SIGINT)
+            break
+    stdout, err = p.communicate(timeout=300)
+    err = "".join(lines) + err
+    assert p.returncode == 130 and "Traceback" not in err, err
+    assert "jaxsph: stopped by SIGINT after frame" in err and "kinetic_energy" in stdout
+    with h5py.File(out) as f:
+        frames = f["time"].shape[0]
+        assert 2 <= frames < 41 and f["position"].shape[:2] == (4, frames)
+        assert f["time"][-1] == pytest.approx((frames - 1) * 0.005)
+        m, v = f["mass"][:], f["velocity"][:, -1]
+        np.testing.assert_allclose(0.5 * np.sum(m * np.sum(v ** 2, -1), -1),
+                                   f["summary/kinetic_energy"][:], rtol=1e-10)
