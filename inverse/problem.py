@@ -98,12 +98,27 @@ def read_csv(path, columns=None, file=None, key="reference.csv"):
     except FileNotFoundError:
         raise CalibrationError(f"no such reference file {str(path)!r}", file=file,
                                key=key) from None
+    if len(lines) < 2:
+        raise CalibrationError(f"{path}: no data rows (a header line, then one row per "
+                               f"reference point)", file=file, key=key)
     header = [h.strip() for h in lines[0].split(",")]
     try:
         data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
     except ValueError as e:
         raise CalibrationError(f"{path}: not a numeric CSV table ({e})", file=file,
                                key=key) from None
+    if data.ndim != 2 or data.shape[1] != len(header):
+        raise CalibrationError(f"{path}: rows of different lengths, or not as many values "
+                               f"as the header's {len(header)} columns", file=file, key=key)
+    bad = np.argwhere(~np.isfinite(data))
+    if bad.size:
+        r, c = bad[0]
+        raise CalibrationError(f"{path}: data row {r + 1}: {header[c]} is {data[r, c]}",
+                               file=file, key=key)
+    if columns is not None and not (isinstance(columns, list) and len(columns) == 2
+                                    and all(isinstance(c, str) for c in columns)):
+        raise CalibrationError(f"give two column names [coordinate, value], got {columns!r}",
+                               file=file, key="reference.columns")
     columns = columns or header[:2]
     out = []
     for c in columns:
@@ -309,6 +324,12 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     if src == "csv":
         cols = rtab.get("columns")
         scale = rtab.get("scale", [1.0, 1.0])
+        if not (isinstance(scale, list) and len(scale) == 2 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and v != 0
+                for v in scale)):
+            raise CalibrationError(f"give two non-zero numbers [coordinate, value] to "
+                                   f"multiply the columns by, got {scale!r}", file=file,
+                                   key="reference.scale")
         a, b = read_csv(base / rtab["csv"], cols, file=file)
         coords_ref, values_ref = a * float(scale[0]), b * float(scale[1])
     where = otab.get("points", otab.get("times"))
@@ -408,7 +429,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                    truth=truth, optimizer=opt,
                    learning_rate=g("optimizer", "learning_rate", float, 0.05, positive=True),
                    iterations=iterations,
-                   stop=stop, history=raw.get("output", {}).get("history"), observable=kind)
+                   stop=stop, history=g("output", "history", str, None), observable=kind)
 
 
 def _perturbation(spec, coords, fluid, cfg, st0, file, key):
@@ -432,8 +453,20 @@ def _perturbation(spec, coords, fluid, cfg, st0, file, key):
     return fld, jnp.asarray(arr, target.dtype)
 
 
+def _inside(points, cfg, file, key):
+    """CalibrationError for the first point outside the scene's domain: SPH interpolation
+    there has no particles and gives 0 whatever the parameters, a loss term that cannot
+    move."""
+    lo, hi = np.asarray(cfg.lo), np.asarray(cfg.hi)
+    for pt in np.asarray(points, np.float64).reshape(-1, cfg.dim):
+        if np.any(pt < lo) or np.any(pt > hi):
+            raise CalibrationError(f"point {pt.tolist()} is outside the domain {lo.tolist()}.."
+                                   f"{hi.tolist()}, where no particle is", file=file, key=key)
+
+
 def _observable(kind, fields, cfg, where, otab, model, file):
     if kind == "profile":
+        _inside(where, cfg, file, "observable.points")
         obs = [observables.profile(cfg, f, where) for f in fields]
         return lambda traj, prm: jnp.concatenate([o(traj, prm) for o in obs])
     if kind == "probe":
@@ -441,6 +474,11 @@ def _observable(kind, fields, cfg, where, otab, model, file):
         if point is None:
             raise CalibrationError("a probe needs point = [...]", file=file,
                                    key="observable.point")
+        if not (isinstance(point, list) and len(point) == cfg.dim and all(
+                isinstance(v, (int, float)) for v in point)):
+            raise CalibrationError(f"give the probe's {cfg.dim} coordinates, got {point!r}",
+                                   file=file, key="observable.point")
+        _inside([point], cfg, file, "observable.point")
         obs = [observables.probe(cfg, f, point, where) for f in fields]
         return lambda traj, prm: jnp.concatenate([o(traj, prm) for o in obs])
     kw = {k: float(otab[k]) for k in ("floor", "band", "softness", "tau", "penalty", "origin")

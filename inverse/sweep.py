@@ -67,6 +67,9 @@ def parse_param(text: str):
     except ValueError:
         raise SweepError(f"{form}; {spec!r} has a value that is not a number") from None
     if ":" not in spec:
+        if len(set(nums)) < len(nums):  # two members would be the same run
+            twice = next(v for v in nums if nums.count(v) > 1)
+            raise SweepError(f"{form}; {twice:g} is given twice")
         return name, np.array(nums)
     if len(parts) != 3:
         raise SweepError(f"{form}; {spec!r} has {len(parts)} fields, not 3")
@@ -76,6 +79,12 @@ def parse_param(text: str):
         raise SweepError(f"{form}; N = {parts[2]!r} is not a whole number") from None
     if n < 1:
         raise SweepError(f"{form}; N must be >= 1, got {n}")
+    if n == 1 and nums[0] != nums[1]:  # linspace(lo, hi, 1) is lo alone
+        raise SweepError(f"{form}; N = 1 would run LO = {nums[0]:g} alone and drop HI = "
+                         f"{nums[1]:g}: give N >= 2, or {name}={nums[0]:g}")
+    if n > 1 and nums[0] == nums[1]:
+        raise SweepError(f"{form}; LO = HI = {nums[0]:g}: the {n} members would be the "
+                         f"same run")
     return name, np.linspace(nums[0], nums[1], n)
 
 

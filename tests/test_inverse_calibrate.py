@@ -348,3 +348,53 @@ def test_a_signal_ends_the_fit_with_its_history_and_report(tmp_path, signum):
     h = json.loads(hist.read_text())
     assert h["reason"] == "interrupted" and 10 <= h["iterations"] < 100000
     assert len(h["history"]) == h["iterations"] + 1
+
+
+CSV_OK = "x,rho\n-0.2,1.0\n0.0,0.6\n0.2,0.2\n"
+INPUT = [  # (calibration body, reference CSV text, message); tracebacks or silent before
+    ('[reference]\ncsv = "r.csv"', "x,rho\n", "reference.csv: ", "no data rows"),
+    ('[reference]\ncsv = "r.csv"', "x,rho\n-0.2,1.0\n0.0,nan\n", "reference.csv: ",
+     "data row 2: rho is nan"),
+    ('[reference]\ncsv = "r.csv"\nscale = 2.0', CSV_OK, "reference.scale: ",
+     "give two non-zero numbers"),
+    ('[reference]\ncsv = "r.csv"\nscale = [1.0, 0.0]', CSV_OK, "reference.scale: ",
+     "give two non-zero numbers"),
+    ('[reference]\ncsv = "r.csv"\ncolumns = ["x"]', CSV_OK, "reference.columns: ",
+     "give two column names"),
+    ('[reference]\ntwin = { alpha = 0.6 }\n' + PTS + '[output]\nhistory = 5', None,
+     "output.history: ", "expected str"),
+    ('[reference]\ntwin = { alpha = 0.6 }\n[observable]\ntype = "probe"\npoint = [0.0, 1.0]\n'
+     'times = { lo = 0.002, hi = 0.002, n = 1 }', None, "observable.point: ",
+     "give the probe's 1 coordinates"),
+    ('[reference]\ntwin = { alpha = 0.6 }\n[observable]\npoints = { lo = 5.0, hi = 6.0, n = 3 }',
+     None, "observable.points: ", "point [5.0] is outside the domain"),
+]
+
+
+@pytest.mark.parametrize("body,csv,key,message", INPUT,
+                         ids=["csv_empty", "csv_nan", "scale_scalar", "scale_zero",
+                              "columns_one", "history_number", "probe_point_dim",
+                              "points_outside"])
+def test_bad_reference_or_observable_input_is_named(tmp_path, body, csv, key, message):
+    """The audit's inputs that gave a traceback (empty CSV, scale = 2.0, one column, a
+    number as the history, a 2D probe point in 1D) or a fit of nothing (a NaN in the
+    reference, a zero scale, profile points outside the domain, where the
+    interpolation is 0 whatever the parameters): each is now one error naming the key."""
+    if csv is not None:
+        (tmp_path / "r.csv").write_text(csv)
+    text = (f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
+            f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n'
+            '[parameters]\nalpha = { initial = 1.0 }\n' + body + '\n')
+    with pytest.raises(problem.CalibrationError) as e:
+        problem.loads(text, file="c.toml", base=tmp_path)
+    assert f"c.toml: {key}" in str(e.value) and message in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("alpha=0.5:1.5:1", "N = 1 would run LO = 0.5 alone and drop HI = 1.5"),
+    ("alpha=1:1:3", "LO = HI = 1: the 3 members would be the same run"),
+    ("alpha=1,0.5,1", "1 is given twice")])
+def test_a_sweep_spec_that_drops_or_repeats_members_is_refused(spec, message):
+    from inverse import sweep
+    with pytest.raises(sweep.SweepError, match=message):
+        sweep.parse_param(spec)
