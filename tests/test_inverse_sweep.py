@@ -120,14 +120,15 @@ def test_an_overflowing_list_grows_and_the_frame_runs_again():
 
 def test_a_collapsing_member_is_flagged_at_the_growth_ceiling():
     """The collapsing patch of the guard tests (c0 = 0.05) beside one that pressure
-    holds (c0 = 0.3), to t = 0.8: the shared capacity grows to 4x the initial need (24)
+    holds (c0 = 0.3), to t = 0.6: the shared capacity grows to 4x the initial need (24)
     and no further, the collapsing member is flagged as overflowing and the other runs
-    on, as its own Simulation does.  Before the ceiling, the list grew 6 times, to every
-    particle (400 a row), and the collapse was reported clean."""
+    on, as its own Simulation does (the ceiling is reached at t = 0.5).  Before the
+    ceiling, the same sweep to t = 0.8 grew the list 6 times, to every particle (400 a
+    row), and reported the collapse clean."""
     sys.path.insert(0, os.path.join(ROOT, "tests"))
     from stability.test_guards import COLLAPSE
     from jaxsph.scene import loads
-    text = COLLAPSE.format(t_end=0.8, fmt="dense", dt="0.002", every="0.1")
+    text = COLLAPSE.format(t_end=0.6, fmt="dense", dt="0.002", every="0.1")
     sc = loads(text.replace("dim = 2", 'dim = 2\ndtype = "float64"'), file="collapse.toml")
     msgs = []
     r = sweep.run_sweep(sc, {"c0": np.array([0.05, 0.3])}, log=msgs.append)
