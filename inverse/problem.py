@@ -168,15 +168,27 @@ def _get(tbl, key, kind, default=..., *, file, section, positive=False):
 
 
 def _grid(spec, dim, file, key):
-    """Points from {lo, hi, n} (1D) or a list of coordinates."""
+    """Points from {lo, hi, n} (1D) or a list of coordinates ([x, ...] in 1D, [[x, y], ...]
+    in 2D and 3D)."""
+    axes = ", ".join("xyz"[:dim])
     if isinstance(spec, dict):
+        if dim > 1:  # it used to pair consecutive values into points
+            raise CalibrationError(f"{{lo, hi, n}} spans one axis; in {dim}D give the points "
+                                   f"as a list of [{axes}]", file=file, key=key)
         lo, hi, n = spec.get("lo"), spec.get("hi"), spec.get("n")
         if lo is None or hi is None or not isinstance(n, int) or n < 1:
             raise CalibrationError("give {lo, hi, n}", file=file, key=key)
-        g = np.linspace(float(lo), float(hi), n)
-        return g[:, None] if dim == 1 else g
-    return np.asarray(spec, np.float64).reshape(-1, dim) if dim > 1 else np.asarray(
-        spec, np.float64)[:, None]
+        return np.linspace(float(lo), float(hi), n)[:, None]
+    try:
+        g = np.asarray(spec, np.float64)
+    except (TypeError, ValueError):
+        g = None
+    if dim == 1 and g is not None and g.ndim == 1:
+        g = g[:, None]
+    if g is None or g.ndim != 2 or g.shape[1] != dim or g.shape[0] == 0:
+        raise CalibrationError(f"give {{lo, hi, n}} (1D) or a non-empty list of points "
+                               f"[{axes}], got {spec!r}", file=file, key=key)
+    return g
 
 
 def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> Problem:

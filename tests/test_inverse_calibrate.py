@@ -193,13 +193,17 @@ TG_BAD = [
      "h_factor 1.4 gives h = 0.14, above the h_max 0.13"),
     ('[parameters]\nh_factor = { initial = 1.2, lower = 1.0, upper = 1.6 }',
      "parameters.h_factor: upper: h_factor 1.6"),
+    # a 1D grid in 2D used to be paired into n/2 points (x, y) without a word
+    ('[parameters]\nh_factor = { initial = 1.2 }\n[reference]\ntwin = { h_factor = 1.25 }\n'
+     '[observable]\nfield = "vx"\npoints = { lo = 0.1, hi = 0.9, n = 10 }',
+     "observable.points: {lo, hi, n} spans one axis; in 2D give the points as a list of [x, y]"),
 ]
 
 
 @pytest.mark.parametrize("body,message", BAD + TG_BAD + IGNORED,
                          ids=["name", "bounds", "csv", "unread", "negative_lower",
                               "negative_initial", "initial_on_limit", "front_1d", "h_initial",
-                              "h_upper", "key_typo", "bound_typo", "output_typo",
+                              "h_upper", "grid_2d", "key_typo", "bound_typo", "output_typo",
                               "twin_unread", "twin_negative", "vy_in_1d", "probe_points",
                               "huber_delta", "l2_delta"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
