@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxsph import dependence, eos, neighbours, simulate, timestep, walls
+from jaxsph import dependence, neighbours, simulate, timestep, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
 from jaxsph.state import domain_error
 
@@ -367,15 +367,15 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     # the clumping bound of a Simulation (guards.max_neighbour_growth, else the EOS's
     # default): the shared capacity grows to that many times the initial need and no
     # further; members that need more are flagged (the others run on)
-    growth = sc.max_neighbour_growth or simulate.MAX_NEIGHBOUR_GROWTH[
-        "liquid" if cfg.eos in eos.WEAKLY_COMPRESSIBLE else "gas"]
+    growth = (simulate.default_neighbour_growth(cfg) if sc.max_neighbour_growth is None
+              else sc.max_neighbour_growth)
     need0 = max(1, neighbours.occupancy(nbrs, st0.n))
-    ceiling = max(int(growth * need0), int(nbrs.idx.shape[-1]))
+    ceiling = max(int(growth * need0), int(nbrs.idx.shape[-1]))  # every capacity below
 
     def rebuilt(cfg_new, mult_new, cap_new):
         """Search, member lists and compiled frame for a grown list or shorter blocks."""
         srch = neighbours.make(cfg_new, warn=False, capacity_multiplier=mult_new)
-        nb = put(_relist(srch, carry.state.x, cap_new, max(ceiling, cap_new)))
+        nb = put(_relist(srch, carry.state.x, cap_new, ceiling))
         _, fr, _ = _programs(cfg_new, srch, spf // cfg_new.rebuild_every, observable,
                              batch, tuple(devices))
         with neighbours.quiet():
@@ -402,8 +402,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             # then the frame again
             reallocations += 1
             mult *= 1.5
-            search, nbb, vframe = rebuilt(cfg, mult, min(int(np.ceil(1.5 * cap)),
-                                                         max(ceiling, cap)))
+            search, nbb, vframe = rebuilt(cfg, mult, min(int(np.ceil(1.5 * cap)), ceiling))
             say(f"sweep: a member's neighbour list overflowed in frame {k + 1} (capacity "
                 f"{cap}); running it again with capacity {nbb.idx.shape[-1]}")
             continue

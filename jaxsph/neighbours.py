@@ -96,17 +96,16 @@ class NeighbourSearch:
     def update(self, x, nbrs):
         """The list for x: rebuilt when a particle has moved more than skin/4 since the
         last build (jax-md's rule, one ``lax.cond``), else ``nbrs`` unchanged."""
-        xs = self.shift(x)
         if self.build is None:
-            return self.fns.update(xs, nbrs)
-        d = displacement_fn(self.cfg)(xs, nbrs.reference_position)
-        moved = jnp.any(jnp.sum(d * d, axis=-1) > self.threshold_sq)
-        return lax.cond(moved, lambda nb: self.build(xs, nb), lambda nb: nb, nbrs)
+            return self.fns.update(self.shift(x), nbrs)
+        return lax.cond(self.needs_update(x, nbrs),
+                        lambda nb: self.build(self.shift(x), nb), lambda nb: nb, nbrs)
 
     def needs_update(self, x, nbrs):
-        """Has a particle moved more than skin/4 since the last build (jax-md's rule)?"""
+        """Has a particle moved more than skin/4 since the last build (jax-md's rule,
+        with its float32 threshold)?"""
         d = displacement_fn(self.cfg)(self.shift(x), nbrs.reference_position)
-        return jnp.any(jnp.sum(d * d, axis=-1) > (0.25 * self.cfg.skin) ** 2)
+        return jnp.any(jnp.sum(d * d, axis=-1) > self.threshold_sq)
 
     def rebuild(self, x, nbrs):
         """A fresh build into ``nbrs``'s capacity.  For batched runs: decide with

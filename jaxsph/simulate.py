@@ -63,6 +63,12 @@ CHECKPOINTS = ("none", "step", "block", "nested")
 #: overflows stops the run (particles clumping; the rule and its measurements:
 #: :meth:`Simulation._grow`) ...
 MAX_NEIGHBOUR_GROWTH = {"liquid": 4.0, "gas": 32.0}
+
+
+def default_neighbour_growth(cfg) -> float:
+    """The clumping bound for ``cfg``'s EOS (:data:`MAX_NEIGHBOUR_GROWTH`), used where
+    the scene gives no ``guards.max_neighbour_growth``."""
+    return MAX_NEIGHBOUR_GROWTH["liquid" if cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE else "gas"]
 #: ... as does an overflow after this many re-allocations in the run ...
 MAX_REALLOCATIONS = 8
 #: ... or after this many within one frame
@@ -448,10 +454,9 @@ class Simulation:
         # the reference of the clumping bound: the list's need at the start (dense: the
         # fullest row; sparse: all pairs), carried over by a resume (files written before
         # it was kept: the resumed list's need, so such a resume allows the growth anew)
-        if max_neighbour_growth is None:
-            max_neighbour_growth = MAX_NEIGHBOUR_GROWTH[
-                "liquid" if cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE else "gas"]
-        self.max_neighbour_growth = float(max_neighbour_growth)
+        self.max_neighbour_growth = float(default_neighbour_growth(cfg)
+                                          if max_neighbour_growth is None
+                                          else max_neighbour_growth)
         kept = -1 if resume is None else int(resume.get("initial_occupancy", -1))
         self.initial_occupancy = (kept if kept > 0 else
                                   max(1, neighbours.occupancy(self.nbrs, n)))
