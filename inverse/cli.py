@@ -133,6 +133,7 @@ def _sweep(args) -> int:
         values = sweep.grid([sweep.parse_param(p) for p in args.param])
         sweep.check_values(values)
         sc = load(args.scene, args.set, t_end=args.t_end)
+        sweep.check_values(values, sc.cfg.eos)  # the EOS's own ranges (gamma-law gamma)
         sweep.check_observable(args.observable, sc.cfg)
     except (SceneError, sweep.SweepError) as e:
         return _err(str(e))

@@ -18,11 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsph import dependence, expr
+from jaxsph import dependence, eos, expr
 from jaxsph.exact import sample as riemann_sample
 from jaxsph.scene import SceneError, load as load_scene
 from jaxsph.simulate import CHECKPOINTS, check_h_factor
-from jaxsph.state import PARAM_DOMAINS, Params, domain_error
+from jaxsph.state import DOMAIN_FLOOR, DOMAIN_TESTS, PARAM_DOMAINS, Params
 
 from . import losses, observables
 from .calibrate import OPTIMIZERS
@@ -259,19 +259,24 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             raise CalibrationError(f"bounds: lower {lo} must be below upper {hi}",
                                    file=file, key=key)
         if name in PARAM_DOMAINS and "perturb" not in spec:  # fit where the model is physical
-            if lo is not None and lo < 0:
-                raise CalibrationError(f"lower: {name} must be >= 0 (as in a scene file), "
-                                       f"so its lower bound too, got {lo:g}", file=file, key=key)
+            own = eos.EOS[cfg.eos].domains.get(name)  # narrower with this EOS
+            dom = own or PARAM_DOMAINS[name]
+            floor = DOMAIN_FLOOR[dom]
+            if lo is not None and lo < floor:
+                where = f" with the {cfg.eos!r} EOS" if own else ""
+                raise CalibrationError(f"lower: {name} must be {DOMAIN_TESTS[dom][1]} (as in a "
+                                       f"scene file{where}), so its lower bound too, got "
+                                       f"{lo:g}", file=file, key=key)
             for b, bn in ((hi, "upper"), (init, "initial")):
-                why = b is not None and b != float("inf") and domain_error(name, b)
+                why = b is not None and b != float("inf") and eos.domain_error(cfg.eos, name, b)
                 if why:
                     raise CalibrationError(f"{bn}: {why}", file=file, key=key)
-            if lo is None:  # positivity: theta = softplus(z) > 0 (or upper - (...))
-                if init <= 0:
-                    raise CalibrationError(f"initial value {init:g} is on {name}'s limit 0, "
-                                           "where a fit that keeps it positive cannot start",
-                                           file=file, key=key)
-                lo = 0.0
+            if lo is None:  # theta = floor + softplus(z) > floor (or upper - (...))
+                if init <= floor:
+                    raise CalibrationError(f"initial value {init:g} is on {name}'s limit "
+                                           f"{floor:g}, where a fit that keeps it above "
+                                           f"cannot start", file=file, key=key)
+                lo = floor
         if (lo is not None and init <= lo) or (hi is not None and init >= hi):
             raise CalibrationError(f"initial value {init} is not strictly inside the bounds "
                                    f"[{lo}, {hi}]", file=file, key=key)
@@ -293,7 +298,9 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     def build(theta):
         prm = dataclasses.replace(prm0, **{n: jnp.asarray(v, prm0.alpha.dtype)
                                            for n, v in theta.items() if n in PARAM_NAMES})
-        st = st0
+        # the state the scene file gives with these constants (a fitted c0 of a
+        # hydrostatic block, a fitted gamma of a gamma-law block given its pressure)
+        st = model.scene.initial_state(prm)
         for n, (fld, shape) in perturb.items():
             st = dataclasses.replace(st, **{fld: getattr(st, fld) + theta[n] * shape})
         return st, prm
@@ -382,7 +389,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             if k not in theta0 and k not in PARAM_NAMES:
                 raise CalibrationError(f"unknown parameter{suggest(k, PARAM_NAMES)}",
                                        file=file, key=f"reference.twin.{k}")
-            why = k in PARAM_DOMAINS and domain_error(k, truth[k])
+            why = k in PARAM_DOMAINS and eos.domain_error(cfg.eos, k, truth[k])
             if why:
                 raise CalibrationError(why, file=file, key=f"reference.twin.{k}")
         unread = dependence.not_read([k for k in truth if k not in theta0], cfg, st0, prm0,

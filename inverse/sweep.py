@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxsph import dependence, neighbours, simulate, timestep, walls
+from jaxsph import dependence, eos, initial, neighbours, simulate, timestep, walls
 from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
 from jaxsph.state import domain_error
 
@@ -219,11 +219,14 @@ def clear_caches():
 
 
 @functools.lru_cache(maxsize=16)
-def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: tuple):
+def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: tuple,
+              per_member: bool = False):
     """(first, frame, sharding) of a sweep, jitted; memoised like jaxsph's own program
     builders, so a second sweep of the same case and member layout compiles nothing.
 
-    first(params, state, nbrs) -> (carry, nbrs) per member; frame(carry, nbrs, params,
+    first(params, state, nbrs) -> (carry, nbrs) per member (``per_member``: the second
+    argument is the scene's :class:`jaxsph.initial.Recipe`, and each member starts from
+    the state its own constants give); frame(carry, nbrs, params,
     step0) -> (carry, nbrs, flags, wall crossings, summaries); sharding: the members'
     NamedSharding over ``devices`` (None on one device)."""
     init, _, _ = simulate.make_step(cfg)
@@ -233,6 +236,8 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
     summ = SUMMARIES[observable]
 
     def first(p, st, nb):
+        if per_member:  # st is the scene's jaxsph.initial.Recipe
+            st = initial.initial_state(st, p, cfg)
         nb1 = search.update(st.x, nb)
         return init(st, p, nb1.idx), nb1
 
@@ -292,11 +297,12 @@ def _relist(search, x, cap: int, most: int | None = None):
 MAX_REALLOCATIONS = 8
 
 
-def check_values(values: dict) -> None:
+def check_values(values: dict, eos_name: str | None = None) -> None:
     """SweepError if a member's value is outside where its parameter is physical (the
-    rules a scene file's keys follow, :data:`jaxsph.state.PARAM_DOMAINS`)."""
+    rules a scene file's keys follow, :data:`jaxsph.state.PARAM_DOMAINS`, narrowed by
+    the EOS ``eos_name``: gamma > 1 for 'gamma_law')."""
     for name, v in values.items():
-        why = domain_error(name, v)
+        why = eos.domain_error(eos_name, name, v) if eos_name else domain_error(name, v)
         if why:
             raise SweepError(f"--param {why}, which no scene file would accept")
 
@@ -327,7 +333,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         raise SweepError(f"--member-batch must be >= 0 (0: automatic), not {member_batch}")
     cfg, st0, prm0 = sc.cfg, sc.state, sc.params
     m = len(next(iter(values.values())))
-    check_values(values)
+    check_values(values, cfg.eos)
     devices = list(devices if devices is not None else jax.devices())
     nd = len(devices)
     mult = 1.25  # the cell lists' room per cell, as a Simulation starts with
@@ -352,13 +358,16 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     prm_b = type(prm0)(**{**prm_b.__dict__,
                           **{n: jnp.asarray(pad(np.asarray(v)), dtype) for n, v in values.items()}})
     spf = sc.steps_per_frame
+    # members whose constants set the initial state (a hydrostatic c0, a gamma-law gamma
+    # with the blocks' pressures, a variable h's h_factor) start from their own
+    per_member = sc.recipe is not None and bool(set(values) & initial.reads(sc.recipe, cfg))
     vfirst, frame, sh = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
-                                  tuple(devices))
+                                  tuple(devices), per_member)
     put = (lambda tree: tree) if sh is None else (lambda tree: jax.device_put(tree, sh))
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
-        carry, nbb = vfirst(prm_b, st0, nbrs)
+        carry, nbb = vfirst(prm_b, sc.recipe if per_member else st0, nbrs)
         # ahead of time, so compile and run times are separate (sharded too)
         vframe = frame.lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0
@@ -377,12 +386,16 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         srch = neighbours.make(cfg_new, warn=False, capacity_multiplier=mult_new)
         nb = put(_relist(srch, carry.state.x, cap_new, ceiling))
         _, fr, _ = _programs(cfg_new, srch, spf // cfg_new.rebuild_every, observable,
-                             batch, tuple(devices))
+                             batch, tuple(devices), per_member)
         with neighbours.quiet():
             return srch, nb, fr.lower(carry, nb, prm_b, 0).compile()
-    take = lambda s: {"position": np.asarray(s.x), "velocity": np.asarray(s.v),  # noqa: E731
-                      "density": np.asarray(s.rho)}
-    frames = [take(carry.state)] if keep_frames else []
+    def take(c):  # a frame's fields, as jaxsph run writes them
+        out = {"position": np.asarray(c.state.x), "velocity": np.asarray(c.state.v),
+               "density": np.asarray(c.state.rho), "pressure": np.asarray(c.aux.p)}
+        if c.state.u is not None:
+            out["energy"] = np.asarray(c.state.u)
+        return out
+    frames = [take(carry)] if keep_frames else []
     dt = float(prm0.dt)
     dt_ratio = _dt_ratios(carry, prm_b, dt, m, cfg)
     flags = np.zeros(mp, np.uint8)
@@ -426,7 +439,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         wall |= np.asarray(w)
         summary = np.asarray(s)
         if keep_frames:
-            frames.append(take(carry.state))
+            frames.append(take(carry))
         k += 1
         say(f"sweep: frame {k}/{sc.n_frames}, {int(np.sum(flags[:m] != 0))} member(s) "
             f"flagged")
@@ -442,7 +455,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
                        rebuild_every=cfg.rebuild_every, dt_ratio=dt_ratio,
-                       mass=np.asarray(st0.m), kind=np.asarray(st0.kind, np.int8))
+                       mass=np.asarray(carry.state.m)[:m] if per_member else np.asarray(st0.m),
+                       kind=np.asarray(st0.kind, np.int8))
 
 
 #: a member whose dt / limit exceeds this is reported (as a Simulation with check_dt)
@@ -471,9 +485,11 @@ def summary_table(r: SweepResult) -> str:
 
 def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool = False):
     """Datasets with a leading member axis: params/<name> (M,), position (M, F+1, N, d),
-    velocity, density (M, F+1, N), flags (M,), overflow/nonfinite/wall_crossing (M,),
-    summary/<observable> (M,), dt_ratio (M,): the largest dt / time-step limit; time
-    (F+1,); mass and kind (N,), shared by the members, as in ``jaxsph run``'s file.
+    velocity, density, pressure and (with an energy equation) energy (M, F+1, N), flags
+    (M,), overflow/nonfinite/wall_crossing (M,), summary/<observable> (M,), dt_ratio
+    (M,): the largest dt / time-step limit; time (F+1,); kind (N,) and mass, (N,) shared
+    by the members as in ``jaxsph run``'s file, or (M, N) where the swept constants set
+    it (hydrostatic blocks and c0, rho0 or gamma).
     Attributes: the final neighbour capacity,
     how often it grew (reallocations) and the final rebuild_every."""
     import h5py

@@ -20,11 +20,13 @@ constant term (``Params.gas_rt_m``).  Equations from the lecture notes (Sobieski
 """
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Optional
+from types import MappingProxyType
+from typing import Callable, Mapping, NamedTuple, Optional
 
 import jax.numpy as jnp
 
-__all__ = ["EquationOfState", "EOS", "WEAKLY_COMPRESSIBLE", "get", "sound_speed_rule"]
+__all__ = ["EquationOfState", "EOS", "WEAKLY_COMPRESSIBLE", "get", "sound_speed_rule",
+           "domain_error"]
 
 #: the EOSs of a weakly compressible liquid (a reference density and sound speed c0;
 #: the density stays within a few percent of rho0); the others are gases
@@ -37,6 +39,9 @@ class EquationOfState(NamedTuple):
     needs_energy: bool
     reference: str
     density: Optional[Callable] = None  # (p, u, params) -> rho, the inverse (wall pressure)
+    #: constants whose physical range is narrower with this EOS than
+    #: :data:`jaxsph.state.PARAM_DOMAINS` says (name -> domain)
+    domains: Mapping[str, str] = MappingProxyType({})
 
 
 def _ideal_p(rho, u, prm):
@@ -88,7 +93,9 @@ def _linear_c(rho, u, prm):
 EOS: dict[str, EquationOfState] = {
     "ideal_gas": EquationOfState(_ideal_p, _ideal_c, False, "relative ideal gas (Sobieski 2024)",
                                    _ideal_rho),
-    "gamma_law": EquationOfState(_gamma_p, _gamma_c, True, "p = (gamma-1) rho u (Monaghan 1992)"),
+    # gamma = 1 gives p = 0 and c = 0 for any u (and u = p / 0 from a block's pressure)
+    "gamma_law": EquationOfState(_gamma_p, _gamma_c, True, "p = (gamma-1) rho u (Monaghan 1992)",
+                                 domains={"gamma": "above_one"}),
     "tait": EquationOfState(_tait_p, _tait_c, False, "Tait / Cole (Monaghan 1994, Batchelor 1967)",
                               _tait_rho),
     "linear": EquationOfState(_linear_p, _linear_c, False, "p = c^2 rho (Sobieski 2024)",
@@ -101,6 +108,14 @@ def get(name: str) -> EquationOfState:
         return EOS[name]
     except KeyError:
         raise KeyError(f"unknown EOS {name!r}; known: {', '.join(EOS)}") from None
+
+
+def domain_error(eos_name: str, name: str, value) -> Optional[str]:
+    """Why ``value`` is outside the range where the constant ``name`` is physical with
+    the EOS ``eos_name`` (:data:`jaxsph.state.PARAM_DOMAINS`, narrowed by the EOS's
+    ``domains``), or None."""
+    from .state import domain_error as _domain_error
+    return _domain_error(name, value, EOS[eos_name].domains.get(name))
 
 
 def sound_speed_rule(rule: str, *, v_max: float | None = None, g: float | None = None,

@@ -30,6 +30,7 @@ import numpy as np
 
 from . import _toml
 from .eos import EOS, WEAKLY_COMPRESSIBLE, sound_speed_rule
+from .eos import domain_error as eos_domain_error
 from .expr import ExpressionError, evaluate
 from .kernels import KERNELS
 from .smoothing import SYMMETRISATIONS
@@ -174,6 +175,17 @@ class Scene:
     blocks: list = field(default_factory=list)
     name: str = ""
     max_neighbour_growth: float | None = None  # [guards]; None: the EOS's default
+    recipe: Any = None  # jaxsph.initial.Recipe: how the state follows from the constants
+
+    def initial_state(self, params=None):
+        """The initial state this scene file gives with the constants ``params`` (a
+        :class:`~jaxsph.state.Params`, traced or not; default the scene's own): the
+        hydrostatic density and mass, a gamma-law block's u from its pressure, and the
+        variable h follow c0, rho0, gamma and h_factor (:mod:`jaxsph.initial`)."""
+        if params is None or self.recipe is None:
+            return self.state
+        from .initial import initial_state
+        return initial_state(self.recipe, params, self.cfg)
 
     @property
     def n_particles(self) -> int:
@@ -389,6 +401,10 @@ def _build(raw: dict, file: str) -> Scene:
     gas = eos_name in ("gamma_law", "ideal_gas")
     prm["rho0"] = eos_t.get("rho0", float, 1.0 if gas else 1000.0, positive=True)
     prm["gamma"] = eos_t.get("gamma", float, 1.4 if needs_u else 7.0, positive=True)
+    why = eos_domain_error(eos_name, "gamma", prm["gamma"])
+    if why:  # gamma-law: gamma = 1 gives p = 0 and c = 0 whatever u
+        raise SceneError(f"{why} with the {eos_name!r} EOS (p = (gamma - 1) rho u)",
+                         file=file, key="eos.gamma")
     prm["gas_rt_m"] = eos_t.get("gas_rt_m", float, 1.0, positive=True)
     if eos_name == "tait":
         prm["p_background"] = eos_t.get("p_background", float, 0.0, nonneg=True)
@@ -1158,7 +1174,9 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     spf, k, dt = plan_steps(t_frame, dt_target, k)
     cfg = cfg.replace(rebuild_every=k)
     params = Params(**{**params.__dict__, "dt": jnp.asarray(dt, f)})
+    from .initial import recipe
+    rec = recipe(blocks, state, params, dim, eos.needs_energy)
     return Scene(path=file, raw=raw, cfg=cfg, state=state, params=params, t_end=t_end,
                  t_frame=t_frame, n_frames=n_frames, steps_per_frame=spf, dt=dt,
                  limits=limits, allow_dt_above_limit=allow, output=output, blocks=blocks,
-                 name=name)
+                 name=name, recipe=rec)

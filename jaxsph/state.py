@@ -127,16 +127,28 @@ PARAM_DOMAINS = {
 }
 
 
-def domain_error(name: str, value) -> Optional[str]:
-    """Why ``value`` (a number or array) is outside ``name``'s :data:`PARAM_DOMAINS`, or
-    None where it is inside (or ``name`` has no domain)."""
-    dom = PARAM_DOMAINS.get(name)
+#: domain -> (test, what the message says); 'above_one' is gamma of the gamma-law EOS
+#: and the domain's lower limit
+DOMAIN_TESTS = {"positive": (lambda v: v > 0, "positive"),
+                "nonneg": (lambda v: v >= 0, ">= 0"),
+                "above_one": (lambda v: v > 1, "> 1")}
+DOMAIN_FLOOR = {"positive": 0.0, "nonneg": 0.0, "above_one": 1.0}
+
+
+def domain_error(name: str, value, domain: Optional[str] = None) -> Optional[str]:
+    """Why ``value`` (a number or array) is outside ``name``'s :data:`PARAM_DOMAINS` (or
+    ``domain``, a key of :data:`DOMAIN_TESTS`), or None where it is inside (or ``name``
+    has no domain)."""
+    dom = domain or PARAM_DOMAINS.get(name)
     v = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(v)):
         return f"{name} must be finite, got {v[~np.isfinite(v)].flat[0]}"
-    bad = v[~(v > 0)] if dom == "positive" else v[v < 0] if dom == "nonneg" else v[:0]
+    if dom is None:
+        return None
+    test, what = DOMAIN_TESTS[dom]
+    bad = v[~test(v)]
     if bad.size:
-        return f"{name} must be {'positive' if dom == 'positive' else '>= 0'}, got {bad.flat[0]:g}"
+        return f"{name} must be {what}, got {bad.flat[0]:g}"
     return None
 
 
