@@ -132,6 +132,11 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     vg = vg.lower(z).compile()
     upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, lambda z: objective(z)[0]))
     state = opt.init(z)
+    # ahead of time too: L-BFGS's state starts with weak-typed leaves that its first two
+    # updates make strong, and a lazily jitted update compiled again for each (two more
+    # compilations of the line search's whole simulation: 2 x 12 s on the small Sod
+    # twin); the compiled update takes either
+    upd = upd.lower(z, state, z, 0.0).compile()
     compile_s = time.perf_counter() - t0
     t1 = time.perf_counter()
     history, reason, stall = [], "budget", 0

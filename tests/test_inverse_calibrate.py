@@ -43,7 +43,11 @@ def test_twin_recovers_alpha_beta_case_size():
         assert abs(fit.theta[k] / v - 1) < 0.02, (k, fit.theta[k], fit.iterations)
 
 
-def test_loop_compiles_once_and_stops():
+@pytest.mark.parametrize("name,lr", [("adam", 0.1), ("lbfgs", 1.0)])
+def test_loop_compiles_once_and_stops(name, lr):
+    """The loss and the update compile once each, for Adam and for L-BFGS (whose state
+    changes weak types in its first two updates: a lazily jitted update compiled three
+    times, each time with the line search's whole simulation)."""
     target = {"a": 2.5, "b": 0.3}
 
     def loss_fn(th):
@@ -51,13 +55,6 @@ def test_loop_compiles_once_and_stops():
 
     tr = {"a": transforms.for_bounds(0.0, 10.0), "b": transforms.for_bounds(0.0)}
     msgs = []
-
-    class H:
-        level = 0
-
-        def handle(self, rec):
-            msgs.append(rec.getMessage())
-
     import logging
     h = logging.Handler()
     h.emit = lambda rec: msgs.append(rec.getMessage())
@@ -66,7 +63,7 @@ def test_loop_compiles_once_and_stops():
     try:
         with jax.log_compiles(True):
             fit = calibrate.calibrate(loss_fn, {"a": 1.0, "b": 1.0}, transforms=tr,
-                                      opt=calibrate.optimizer("adam", 0.1), iterations=400,
+                                      opt=calibrate.optimizer(name, lr), iterations=400,
                                       target=1e-10, log=lambda m: None)
     finally:
         log.removeHandler(h)
@@ -75,7 +72,7 @@ def test_loop_compiles_once_and_stops():
     assert fit.theta["b"] == pytest.approx(0.3, abs=1e-4)
     n_objective = sum("objective" in m and "Compiling" in m for m in msgs)
     n_update = sum("<lambda>" in m and "Compiling" in m for m in msgs)
-    assert n_objective <= 1 and n_update <= 1, msgs
+    assert n_objective == 1 and n_update == 1, msgs
     assert len(fit.history) == fit.iterations + 1
 
 
