@@ -47,10 +47,13 @@ _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.glob
 
 
 def optimizer(name: str, learning_rate: float):
-    try:
-        return OPTIMIZERS[name](learning_rate)
-    except KeyError:
-        raise KeyError(f"unknown optimizer {name!r}; known: {', '.join(OPTIMIZERS)}") from None
+    """The optax optimiser ``name`` (:data:`OPTIMIZERS`) at ``learning_rate`` (> 0: at 0
+    the fit never moves, below it climbs the loss)."""
+    if name not in OPTIMIZERS:
+        raise KeyError(f"unknown optimizer {name!r}; known: {', '.join(OPTIMIZERS)}")
+    if not learning_rate > 0:
+        raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
+    return OPTIMIZERS[name](learning_rate)
 
 
 @dataclass

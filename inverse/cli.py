@@ -1,7 +1,7 @@
 """``jaxsph calibrate`` and ``jaxsph sweep`` (dispatched from :mod:`jaxsph.cli`).
 
     jaxsph calibrate CALIB.toml [--iterations N] [--t-end T] [--history FILE.json] [--set ...]
-                     [--quiet]
+                     [--overwrite] [--quiet]
     jaxsph sweep CASE.toml --param alpha=0.1:2.0:32 [--param beta=...] [--set ...]
                  [--t-end T] [--out FILE.h5] [--observable NAME] [--member-batch B]
                  [--cpu-devices K] [--overwrite] [--quiet]
@@ -10,12 +10,17 @@ Bad input: one line ``jaxsph: error: ...`` and exit status 2, as ``jaxsph run``.
 """
 from __future__ import annotations
 
+import functools
 import json
+import math
 import os
 import signal
 import sys
 
 __all__ = ["add_parsers", "main"]
+
+#: a history is JSON (.json) or HDF5 (.h5, .hdf5)
+HISTORY_NAMES = (".json", ".h5", ".hdf5")
 
 
 def _err(msg: str) -> int:
@@ -31,6 +36,7 @@ def add_parsers(sub):
     c.add_argument("--history", help="history file (.json or .h5; default [output] history)")
     c.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="scene override, applied after the file's [case] set")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing history")
     c.add_argument("--quiet", action="store_true")
     s = sub.add_parser("sweep", help="run a vmapped batch of parameter values")
     s.add_argument("scene")
@@ -66,8 +72,11 @@ def _calibrate(args) -> int:
     ov = {k: v for k, v in (("optimizer.iterations", args.iterations),
                             ("case.t_end", args.t_end)) if v is not None}
     # the history's place is checked before the fit (and the command line's before a twin
-    # reference runs): a long fit's history must not be lost at its end
-    why = args.history and output_problem(args.history, overwrite=True)
+    # reference runs): a long fit's history must not be lost at its end, nor an earlier
+    # fit's history overwritten without --overwrite
+    history_problem = functools.partial(output_problem, overwrite=args.overwrite,
+                                        names=HISTORY_NAMES, what="JSON or HDF5")
+    why = args.history and history_problem(args.history)
     if why:
         return _err(why)
     try:
@@ -76,7 +85,7 @@ def _calibrate(args) -> int:
         return _err(e.args[0] if isinstance(e, KeyError) else str(e))
     hist = args.history or pb.history or (
         os.path.splitext(os.path.basename(args.calibration))[0] + "_history.json")
-    why = None if args.history else output_problem(hist, overwrite=True)  # the file's
+    why = None if args.history else history_problem(hist)  # the file's
     if why:
         return _err(why)
     log(f"jaxsph: calibrate {', '.join(pb.names)} on {pb.model.scene.name}: "
@@ -106,10 +115,22 @@ def _calibrate(args) -> int:
     return 0 if fit.reason != "flags" else 1
 
 
+def _strict(x):
+    """``x`` with every non-finite float as None: strict JSON has no NaN or Infinity."""
+    if isinstance(x, dict):
+        return {k: _strict(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_strict(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
+
+
 def _write_history(path, fit, pb):
+    """The same record in either format: JSON keys, or HDF5 attributes (scalars, the
+    fitted values as ``fitted_NAME``, the twin's as ``truth_NAME``) and ``history/KEY``
+    datasets (one entry per iteration)."""
     d = fit.as_dict()
     d.update(calibration=pb.path, truth=pb.truth, parameters=list(pb.names))
-    if path.endswith((".h5", ".hdf5")):
+    if path.lower().endswith((".h5", ".hdf5")):
         import h5py
         import numpy as np
         with h5py.File(path, "w") as f:
@@ -117,10 +138,15 @@ def _write_history(path, fit, pb):
                 f[f"history/{k}"] = np.array([h[k] for h in fit.history])
             for k, v in fit.theta.items():
                 f.attrs[f"fitted_{k}"] = v
-            f.attrs["loss"], f.attrs["reason"] = fit.loss, fit.reason
+            for k, v in (pb.truth or {}).items():
+                f.attrs[f"truth_{k}"] = v
+            f.attrs["parameters"] = list(pb.names)
+            for k in ("loss", "reason", "iterations", "best_iteration", "initial_loss",
+                      "compile_s", "run_s", "calibration"):
+                f.attrs[k] = d[k]
         return
     with open(path, "w") as f:
-        json.dump(d, f, indent=1)
+        json.dump(_strict(d), f, indent=1, allow_nan=False)
 
 
 def _sweep(args) -> int:

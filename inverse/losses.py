@@ -18,17 +18,36 @@ import jax.numpy as jnp
 __all__ = ["LOSSES", "get", "l2", "l1", "huber"]
 
 
+def _residuals(pred, ref, scale):
+    """(pred - ref) / scale, refusing shapes that differ: (3,) against (3, 1) would
+    broadcast to 9 residuals, each prediction against every reference value."""
+    if jnp.shape(pred) != jnp.shape(ref):
+        raise ValueError(f"prediction shape {jnp.shape(pred)} differs from the reference's "
+                         f"{jnp.shape(ref)}")
+    return (pred - ref) / scale
+
+
+def _positive(name, v):
+    if not v > 0:
+        raise ValueError(f"{name} must be positive, got {v!r}")
+
+
 def l2(scale: float = 1.0) -> Callable:
-    return lambda pred, ref: jnp.mean(((pred - ref) / scale) ** 2)
+    _positive("scale", scale)
+    return lambda pred, ref: jnp.mean(_residuals(pred, ref, scale) ** 2)
 
 
 def l1(scale: float = 1.0) -> Callable:
-    return lambda pred, ref: jnp.mean(jnp.abs((pred - ref) / scale))
+    _positive("scale", scale)
+    return lambda pred, ref: jnp.mean(jnp.abs(_residuals(pred, ref, scale)))
 
 
 def huber(scale: float = 1.0, delta: float = 1.0) -> Callable:
+    _positive("scale", scale)
+    _positive("delta", delta)
+
     def loss(pred, ref):
-        r = jnp.abs((pred - ref) / scale)
+        r = jnp.abs(_residuals(pred, ref, scale))
         return jnp.mean(jnp.where(r <= delta, 0.5 * r ** 2, delta * (r - 0.5 * delta)))
 
     return loss

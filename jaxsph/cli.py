@@ -150,11 +150,20 @@ def _constants(sc) -> str:
                      for f in dataclasses.fields(sc.params) if f.name in read)
 
 
-def output_problem(path: str, overwrite: bool) -> str | None:
-    """Why ``path`` cannot take a new output file ('FILE: message'), or None."""
+#: the file names each kind of output is written under (HDF5 frames; a history also JSON)
+HDF5_NAMES = (".h5", ".hdf5")
+
+
+def output_problem(path: str, overwrite: bool, names: tuple = HDF5_NAMES,
+                   what: str = "HDF5") -> str | None:
+    """Why ``path`` cannot take a new output file ('FILE: message'), or None.  ``names``:
+    the endings its format goes under (a run's frames under 'x.json' would be HDF5)."""
     parent = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path):
         return f"{path}: cannot write output: it is a directory"
+    if not path.lower().endswith(names):
+        return (f"{path}: this output is written as {what}: give a file name ending in "
+                f"{' or '.join(names)}")
     if os.path.exists(path) and not overwrite:
         return f"{path}: output file exists; pass --overwrite to replace it"
     if not os.path.isdir(parent):

@@ -324,6 +324,15 @@ def test_output_that_cannot_be_created(tmp_path, capsys):
     assert line.startswith("jaxsph: error: /proc/jaxsph_test.h5: cannot write output: ")
 
 
+def test_output_under_another_formats_name(tmp_path, capsys):
+    """jaxsph run writes HDF5: under 'x.json' (it did) a reader of the name is misled."""
+    out = tmp_path / "x.json"
+    line = _one_error_line(capsys, main(["run", _scene(tmp_path, None), "--out", str(out)]))
+    assert line == (f"jaxsph: error: {out}: this output is written as HDF5: give a file name "
+                    "ending in .h5 or .hdf5")
+    assert not out.exists()
+
+
 def test_output_is_a_directory(tmp_path, capsys):
     line = _one_error_line(capsys, main(["run", _scene(tmp_path, None), "--out",
                                          str(tmp_path)]))

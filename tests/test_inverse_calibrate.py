@@ -1,6 +1,7 @@
 """Calibration: the twin experiment, the loop's stop rules and compile-once, transforms,
 losses, and calibration-file errors (one line, exit 2)."""
 import json
+import math
 import os
 import signal
 import subprocess
@@ -97,6 +98,23 @@ def test_losses():
     assert float(losses.get("huber", delta=1.0)(p, r)) == pytest.approx((0 + 0.5 + 3.5) / 3)
     with pytest.raises(KeyError, match="l2"):
         losses.get("l3")
+    # (3,) against (3, 1) broadcast to 9 residuals, each prediction against every value
+    with pytest.raises(ValueError, match=r"prediction shape \(3,\) differs from the "
+                                         r"reference's \(3, 1\)"):
+        losses.l2()(p, r[:, None])
+    for bad in (lambda: losses.huber(delta=0.0), lambda: losses.l1(scale=-1.0)):
+        with pytest.raises(ValueError, match="must be positive"):
+            bad()
+
+
+@pytest.mark.parametrize("lr", [0.0, -0.1])
+def test_an_optimizer_that_cannot_descend_is_refused(lr):
+    """At learning rate 0 a fit never moves; below 0 it climbs (the CLI refused both, the
+    API took them)."""
+    with pytest.raises(ValueError, match=f"learning_rate must be positive, got {lr}"):
+        calibrate.optimizer("adam", lr)
+    with pytest.raises(KeyError, match="unknown optimizer 'adma'"):
+        calibrate.optimizer("adma", 0.1)
 
 
 def test_set_overrides_follow_the_files_case_set(tmp_path):
@@ -253,9 +271,18 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
                  '[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 0.5 }\n'
                  '[observable]\npoints = { lo = -0.4, hi = 0.4, n = 5 }\n')
     missing = tmp_path / "nodir" / "h.json"
+    earlier = tmp_path / "h.json"
+    earlier.write_text("an earlier fit's history")
     for args, why in (
             (["--history", str(missing)], f"{missing}: cannot write output: directory "
                                           f"{missing.parent} does not exist"),
+            # was overwritten without a word
+            (["--history", str(earlier)], f"{earlier}: output file exists; pass --overwrite "
+                                          "to replace it"),
+            # was written as JSON under any name
+            (["--history", str(tmp_path / "h.txt")], "h.txt: this output is written as JSON "
+                                                     "or HDF5: give a file name ending in "
+                                                     ".json or .h5 or .hdf5"),
             (["--iterations", "-1"], "optimizer.iterations: must be >= 0, got -1"),
             (["--set", "time.t_end=0.001"], "case.t_end: the run's length is [case] t_end "
                                             "here, not the scene's time.t_end: give it with "
@@ -263,14 +290,43 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
         r = _calibrate_cli(str(f), *args)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert why in r.stderr and "iter " not in r.stderr, r.stderr
+    assert earlier.read_text() == "an earlier fit's history"
     r = _calibrate_cli(str(f), "--t-end", "0.001", "--iterations", "0", "--history",
-                       str(tmp_path / "h.json"))
+                       str(earlier), "--overwrite")
     assert r.returncode == 0, r.stderr
-    hist = json.loads((tmp_path / "h.json").read_text())
+    hist = json.loads(earlier.read_text())
     assert hist["iterations"] == 0 and len(hist["history"]) == 1
+    # the HDF5 history holds the same record (it lacked the initial loss, the iteration
+    # counts, the twin's truth and the timings)
+    r = _calibrate_cli(str(f), "--t-end", "0.001", "--iterations", "0", "--history",
+                       str(tmp_path / "h.h5"))
+    assert r.returncode == 0, r.stderr
+    import h5py
+    with h5py.File(tmp_path / "h.h5") as h:
+        for k in ("loss", "reason", "iterations", "best_iteration", "initial_loss"):
+            assert h.attrs[k] == hist[k], k
+        assert h.attrs["truth_alpha"] == hist["truth"]["alpha"] == 0.5
+        assert h.attrs["fitted_alpha"] == hist["theta"]["alpha"]
+        assert list(h.attrs["parameters"]) == hist["parameters"] == ["alpha"]
+        assert h.attrs["compile_s"] > 0 and h.attrs["run_s"] > 0
+        np.testing.assert_array_equal(h["history/loss"][:], [e["loss"] for e in hist["history"]])
     pb = problem.load(f, {"case.t_end": 0.001})
     assert pb.model.n_steps * float(pb.model.scene.params.dt) == pytest.approx(0.001)
     assert f"{pb.model.n_steps} steps" in r.stderr.splitlines()[0]
+
+
+def test_a_json_history_is_strict_json_after_a_non_finite_loss(tmp_path):
+    """A fit whose first loss is NaN has NaN initial and best losses: the JSON history
+    writes them as null (it wrote a bare NaN, which strict JSON readers refuse)."""
+    from types import SimpleNamespace
+    from inverse.cli import _write_history
+    loss = lambda th: (jnp.nan * th["a"], jnp.zeros((), jnp.uint8))  # noqa: E731
+    fit = calibrate.calibrate(loss, {"a": 1.0}, iterations=3, log=lambda m: None)
+    assert fit.reason == "flags" and math.isnan(fit.initial_loss)
+    path = tmp_path / "h.json"
+    _write_history(str(path), fit, SimpleNamespace(path="c.toml", truth=None, names=("a",)))
+    d = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
+    assert d["initial_loss"] is None and d["loss"] is None and d["reason"] == "flags"
 
 
 def test_the_fit_is_the_lowest_loss_evaluated_not_the_last():

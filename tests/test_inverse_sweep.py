@@ -354,6 +354,10 @@ def test_cli_sweep_refuses_an_unwritable_output_before_it_runs(tmp_path):
                 *sum([["--set", s] for s in SMALL], []))
     assert r.returncode == 2 and r.stderr.splitlines() == [
         f"jaxsph: error: {out}: cannot write output: directory {out.parent} does not exist"]
+    # a name another format goes under (the file was HDF5 under 'm.json')
+    out = tmp_path / "m.json"
+    assert main(["sweep", TG, "--param", "mu=0.01,0.02", "--out", str(out)]) == 2
+    assert not out.exists()
 
 
 def test_a_signal_ends_the_sweep_with_the_frames_done(tmp_path):
