@@ -369,6 +369,9 @@ def _build(raw: dict, file: str) -> Scene:
             raise SceneError(f"unknown effect{_suggest(k, EFFECT_NAMES)}", file=file,
                              key=f"effects.{k}")
     gravity = eff.vector("gravity", dim, None) if "gravity" in eff.data else None
+    if gravity is not None and not any(gravity):  # a compiled term that adds nothing
+        raise eff.err("gravity", f"{list(map(float, gravity))} adds no force: drop the key "
+                      f"(the step would carry a gravity term that does nothing)")
     av = _effect_table(eff, "artificial_viscosity", file)
     pv = _effect_table(eff, "physical_viscosity", file)
     en = _effect_table(eff, "energy", file)

@@ -183,6 +183,12 @@ ROWS = [
      "{scene}: effects.energy: EOS 'gamma_law' needs the internal energy: add [effects.energy]"),
     ("gamma-law-no-pressure", [], ("pressure = 1.0\n", ""),
      "{scene}: block[0]: EOS 'gamma_law' needs 'pressure' or 'energy' in every block"),
+    # gamma = 1: p = (gamma - 1) rho u = 0 for any u, and u = p / 0 from the pressure
+    ("gamma-law-gamma-one", S("eos.gamma=1.0"), None,
+     "{scene}: eos.gamma: gamma must be > 1, got 1 with the 'gamma_law' EOS"),
+    # a compiled term that adds nothing (as mu = 0 is refused)
+    ("gravity-zero", S("effects.gravity=[0.0]"), None,
+     "{scene}: effects.gravity: [0.0] adds no force: drop the key"),
     ("negative-energy", S("block.0.pressure=-1.0"), None,
      "{scene}: block[0].pressure: gives a negative internal energy (min -2.5)"),
     ("density-and-hydrostatic", S("block.0.hydrostatic={surface=1.0, g=9.81}"), None,
