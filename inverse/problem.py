@@ -21,7 +21,7 @@ import numpy as np
 from jaxsph import dependence, eos, expr
 from jaxsph.exact import sample as riemann_sample
 from jaxsph.scene import SceneError, load as load_scene
-from jaxsph.simulate import CHECKPOINTS, check_h_factor
+from jaxsph.simulate import CHECKPOINTS
 from jaxsph.state import DOMAIN_FLOOR, DOMAIN_TESTS, PARAM_DOMAINS, Params
 
 from . import losses, observables
@@ -285,9 +285,10 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             perturb[name] = _perturbation(spec["perturb"], coords, fluid, cfg, st0, file, key)
 
     if "h_factor" in theta0 and "h_factor" not in perturb:
-        # constant h: above h_max/dx the run misses pairs (it stops with a guard flag)
+        # constant h: above h_max/dx the run misses pairs (it stops with a guard flag);
+        # variable h: a dummy wall must still fill kappa h (as the scene file requires)
         for label, v in (("initial", theta0["h_factor"]), ("upper", bounds["h_factor"][1])):
-            why = v is not None and check_h_factor(float(v), cfg)
+            why = v is not None and model.scene.h_factor_problem(float(v))
             if why:
                 raise CalibrationError(f"{label}: {why}", file=file, key="parameters.h_factor")
     unread = dependence.not_read([n for n in theta0 if n in PARAM_NAMES and n not in perturb],

@@ -177,6 +177,24 @@ class Scene:
     max_neighbour_growth: float | None = None  # [guards]; None: the EOS's default
     recipe: Any = None  # jaxsph.initial.Recipe: how the state follows from the constants
 
+    def h_factor_problem(self, h_factor: float) -> str | None:
+        """Why this scene cannot run with ``h_factor`` (a sweep member, a fit's start or
+        bound), as its file would refuse it, or None: a constant h above the h_max of
+        the neighbour cut-off, or (variable h) a dummy wall thinner than kappa h."""
+        from .kernels import get as get_kernel
+        from .simulate import check_h_factor
+        why = check_h_factor(h_factor, self.cfg)
+        if why:
+            return why
+        thin = _thin_dummy_wall(self.blocks, get_kernel(self.cfg.kernel).kappa,
+                                self.cfg.h_max, h_factor, self.cfg.smoothing)
+        if thin:
+            i, b, reach = thin
+            return (f"h_factor {h_factor:.6g} needs {math.ceil(reach / b.dx - 1e-9)} rows of "
+                    f"dummy particles in block[{i}] ({b.name!r}) to fill kappa h = "
+                    f"{reach:.4g}; it has {b.layers}")
+        return None
+
     def initial_state(self, params=None):
         """The initial state this scene file gives with the constants ``params`` (a
         :class:`~jaxsph.state.Params`, traced or not; default the scene's own): the
@@ -561,19 +579,16 @@ def _build(raw: dict, file: str) -> Scene:
         h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
     from .kernels import get as get_kernel
     kappa = get_kernel(kernel).kappa
-    for i, b in enumerate(blocks):
-        # the support the wall must fill: kappa h_max (constant h), or kappa times the
-        # initial h of its own spacing (variable h; the flow may raise it later)
-        reach = kappa * (h_max if smoothing == "constant" else h_factor * b.dx)
-        if (b.layers is not None and b.model.type == "dummy"
-                and b.layers * b.dx < reach * (1 - 1e-9)):
-            need = math.ceil(reach / b.dx - 1e-9)
-            fix = f"use layers = {need}" if "layers" in blocks_raw[i] or blocks_raw[i].get(
-                "shape") == "frame" else f"make the box {need} rows of dx thick"
-            raise SceneError(f"{b.layers} rows of dummy particles (depth {b.layers * b.dx:.4g}) "
-                             f"do not fill the kernel support kappa h = {reach:.4g}: "
-                             f"{fix}", file=file, key=f"block[{i}]" + (
-                                 ".layers" if "use layers" in fix else ""))
+    thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
+    if thin:
+        i, b, reach = thin
+        need = math.ceil(reach / b.dx - 1e-9)
+        fix = f"use layers = {need}" if "layers" in blocks_raw[i] or blocks_raw[i].get(
+            "shape") == "frame" else f"make the box {need} rows of dx thick"
+        raise SceneError(f"{b.layers} rows of dummy particles (depth {b.layers * b.dx:.4g}) "
+                         f"do not fill the kernel support kappa h = {reach:.4g}: "
+                         f"{fix}", file=file, key=f"block[{i}]" + (
+                             ".layers" if "use layers" in fix else ""))
     if ghosts and grad_h:
         raise SceneError("ghost walls are not implemented with grad-h terms", file=file,
                          key="ghost")
@@ -862,6 +877,18 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     else:
         rows = None
     return Block(name, kind, x, dx, rho, v, p, u, model, no_go, rows, hydro)
+
+
+def _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing):
+    """(index, block, kappa h) of the first dummy wall thinner than the kernel support it
+    must fill, or None: kappa h_max (constant h), or kappa times the initial h of its
+    own spacing, h_factor dx (variable h; the flow may raise it later)."""
+    for i, b in enumerate(blocks):
+        reach = kappa * (h_max if smoothing == "constant" else h_factor * b.dx)
+        if (b.layers is not None and b.model.type == "dummy"
+                and b.layers * b.dx < reach * (1 - 1e-9)):
+            return i, b, reach
+    return None
 
 
 def _hydrostatic_gravity(g, gravity, dim, i, file):

@@ -202,6 +202,9 @@ IGNORED = [
     (TWIN_A + PTS + '[loss]\ntype = "huber"\ndelta = 0.0', "loss.delta: must be positive"),
     (TWIN_A + PTS + '[loss]\ntype = "l2"\ndelta = 0.1', "loss.delta: the l2 loss has no 'delta'"),
 ]
+#: the tube's 4-row end walls hold variable h up to h_factor 2.0 (the scene file refuses 2.2)
+BAD.append(('[parameters]\nh_factor = { initial = 2.0, upper = 2.2 }',
+            "parameters.h_factor: upper: h_factor 2.2 needs 5 rows of dummy particles"))
 #: a constant-h Taylor-Green scene: h_factor above h_max/dx (1.3) would miss pairs
 TG_BAD = [
     ('[parameters]\nh_factor = { initial = 1.4 }', "parameters.h_factor: initial: "
@@ -217,13 +220,14 @@ TG_BAD = [
 
 @pytest.mark.parametrize("body,message", BAD + TG_BAD + IGNORED,
                          ids=["name", "bounds", "csv", "unread", "negative_lower",
-                              "negative_initial", "initial_on_limit", "front_1d", "h_initial",
+                              "negative_initial", "initial_on_limit", "front_1d", "h_walls",
+                              "h_initial",
                               "h_upper", "grid_2d", "key_typo", "bound_typo", "output_typo",
                               "twin_unread", "twin_negative", "vy_in_1d", "probe_points",
                               "huber_delta", "l2_delta"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
     f = tmp_path / "c.toml"
-    if "h_factor" in body:
+    if body in dict(TG_BAD):
         case = (f'[case]\nfile = "{ROOT}/cases/taylor_green_2d.toml"\n'
                 'set = ["block.0.dx=0.1"]\nt_end = 0.002\n')
     else:

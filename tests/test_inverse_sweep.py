@@ -175,6 +175,21 @@ def test_an_h_factor_beyond_the_cut_off_is_refused():
 SOD = os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml")
 
 
+def test_an_h_factor_its_dummy_walls_cannot_hold_is_refused():
+    """Variable h: the tube's 4-row end walls fill kappa h_factor dx up to h_factor 2.0;
+    the scene file refuses 2.2, and a sweep member or a fit's bound at 2.2 is refused the
+    same way (they ran, with the wall's kernel support cut short)."""
+    from jaxsph.scene import SceneError
+    tiny = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "block.3.dx=0.05"]
+    with pytest.raises(SceneError, match="4 rows of dummy particles"):
+        load(SOD, tiny + ["sph.h_factor=2.2"])
+    sc = load(SOD, tiny, t_end=1e-3)
+    assert sc.h_factor_problem(2.0) is None
+    with pytest.raises(sweep.SweepError, match=r"--param h_factor 2.2 needs 5 rows of dummy "
+                                               r"particles in block\[2\] \('left_end'\)"):
+        sweep.run_sweep(sc, {"h_factor": np.array([2.0, 2.2])}, keep_frames=False)
+
+
 def test_a_surge_front_where_it_means_nothing_is_refused():
     """The front is the fluid's largest x near the floor: Taylor-Green wraps x and the
     tube is 1D (x is also the vertical).  Both refuse it, on the command line before it
