@@ -118,7 +118,7 @@ def test_sweep_members_start_from_the_state_their_constants_give():
 
 
 def test_a_fitted_gamma_starts_from_the_blocks_pressures(tmp_path):
-    """Fitting gamma on the shock tube: the model's pressure two steps in is still the
+    """Fitting gamma on the shock tube: the model's pressure one step in is still the
     blocks' p = 1 and 0.1 away from the diaphragm (to the interpolation's 1e-3), for any
     gamma (u follows gamma).
     Before, u was the scene's, and gamma = 1.6 gave p = 1.5 and 0.15."""
@@ -142,3 +142,23 @@ def test_a_fitted_gamma_starts_from_the_blocks_pressures(tmp_path):
                      '[observable]\nfield = "p"\npoints = [-0.3, 0.3]\n')
         with pytest.raises(problem.CalibrationError, match=re.escape(message)):
             problem.load(f)
+
+
+def test_a_fits_gradient_through_the_initial_state_matches_central_differences(tmp_path):
+    """d loss / d gamma of a calibration (the tube's density and pressure profiles after
+    ~20 steps): gamma acts through the EOS and through u0 = p / ((gamma - 1) rho), and
+    the reverse-mode gradient equals central differences of the loss to 1e-5 (float64,
+    step 1e-6 relative)."""
+    f = tmp_path / "c.toml"
+    f.write_text(f'[case]\nfile = "{SOD}"\nset = {TINY_SOD!r}\nt_end = 0.01\n'
+                 '[parameters]\ngamma = { initial = 1.4, upper = 2.0 }\n'
+                 '[reference]\ntwin = { gamma = 1.6 }\n[observable]\nfield = ["rho", "p"]\n'
+                 'points = { lo = -0.3, hi = 0.3, n = 13 }\n')
+    pb = problem.load(f)
+    assert pb.model.n_steps >= 20
+    loss = jax.jit(lambda g: pb.loss_fn({"gamma": g})[0])
+    g0, eps = 1.45, 1.45e-6
+    ad = float(jax.grad(loss)(jnp.asarray(g0)))
+    fd = (float(loss(g0 + eps)) - float(loss(g0 - eps))) / (2 * eps)
+    assert ad < 0  # gamma below the twin's 1.6: the loss falls towards it
+    assert ad == pytest.approx(fd, rel=1e-5)
