@@ -135,12 +135,13 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     vg = vg.lower(z).compile()
     upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, lambda z: objective(z)[0]))
     state = opt.init(z)
-    # ahead of time too: L-BFGS's state starts with weak-typed leaves that its first two
-    # updates make strong, and a lazily jitted update compiled again for each (two more
-    # compilations of the line search's whole simulation: 2 x 12 s on the small Sod
-    # twin); the compiled update takes either
-    upd = upd.lower(z, state, z, 0.0).compile()
     compile_s = time.perf_counter() - t0
+    # the update is compiled ahead of time, at its first use (a fit that stops at
+    # iteration 0 never compiles it): L-BFGS's state starts with weak-typed leaves that
+    # its first two updates make strong, and a lazily jitted update compiled again for
+    # each (two more compilations of the line search's whole simulation: 2 x 12 s on the
+    # small Sod twin); the compiled update takes either
+    upd_c = None
     t1 = time.perf_counter()
     history, reason, stall = [], "budget", 0
     best = None
@@ -184,7 +185,12 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
         if interrupted is not None and interrupted():
             reason = "interrupted"
             break
-        z, state = upd(g, state, z, loss)
+        if upd_c is None:
+            t_c = time.perf_counter()
+            upd_c = upd.lower(z, state, z, 0.0).compile()
+            compile_s += time.perf_counter() - t_c
+            t1 += time.perf_counter() - t_c  # run_s: iterations only
+        z, state = upd_c(g, state, z, loss)
     if history:
         h = history[-1]
         show(h["iteration"], h["loss"], {n: h[n] for n in names}, h["grad_norm"], last=True)

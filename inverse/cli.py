@@ -33,7 +33,8 @@ def add_parsers(sub):
     c.add_argument("calibration")
     c.add_argument("--iterations", type=int, help="override optimizer.iterations")
     c.add_argument("--t-end", type=float, help="override [case] t_end (the run's length)")
-    c.add_argument("--history", help="history file (.json or .h5; default [output] history)")
+    c.add_argument("--history",
+                   help="history file (.json, .h5 or .hdf5; default [output] history)")
     c.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="scene override, applied after the file's [case] set")
     c.add_argument("--overwrite", action="store_true", help="replace an existing history")
@@ -76,16 +77,17 @@ def _calibrate(args) -> int:
     # fit's history overwritten without --overwrite
     history_problem = functools.partial(output_problem, overwrite=args.overwrite,
                                         names=HISTORY_NAMES, what="JSON or HDF5")
-    why = args.history and history_problem(args.history)
+    default = os.path.splitext(os.path.basename(args.calibration))[0] + "_history.json"
+    early = args.history or _file_history(args.calibration) or default
+    why = history_problem(early)  # before the twin reference runs (minutes, for a dam break)
     if why:
         return _err(why)
     try:
         pb = problem.load(args.calibration, ov, sets=args.set)
     except (problem.CalibrationError, KeyError) as e:  # KeyError's str() adds quotes
         return _err(e.args[0] if isinstance(e, KeyError) else str(e))
-    hist = args.history or pb.history or (
-        os.path.splitext(os.path.basename(args.calibration))[0] + "_history.json")
-    why = None if args.history else history_problem(hist)  # the file's
+    hist = args.history or pb.history or default
+    why = None if hist == early else history_problem(hist)
     if why:
         return _err(why)
     log(f"jaxsph: calibrate {', '.join(pb.names)} on {pb.model.scene.name}: "
@@ -113,6 +115,18 @@ def _calibrate(args) -> int:
     if stops:
         return 128 + int(stops[0])
     return 0 if fit.reason != "flags" else 1
+
+
+def _file_history(path):
+    """The calibration file's ``[output] history`` if it reads as a string, else None
+    (the loader then reports what is wrong with the file)."""
+    import tomllib
+    try:
+        with open(path, "rb") as f:
+            h = tomllib.load(f).get("output", {}).get("history")
+    except (OSError, tomllib.TOMLDecodeError, AttributeError):
+        return None
+    return h if isinstance(h, str) else None
 
 
 def _strict(x):

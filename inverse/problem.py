@@ -391,6 +391,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                 raise CalibrationError(f"unknown parameter{suggest(k, PARAM_NAMES)}",
                                        file=file, key=f"reference.twin.{k}")
             why = k in PARAM_DOMAINS and eos.domain_error(cfg.eos, k, truth[k])
+            if not why and k == "h_factor":  # the cut-off, and (variable h) the walls
+                why = model.scene.h_factor_problem(float(truth[k]))
             if why:
                 raise CalibrationError(why, file=file, key=f"reference.twin.{k}")
         unread = dependence.not_read([k for k in truth if k not in theta0], cfg, st0, prm0,

@@ -120,7 +120,7 @@ def _wall_crossing(s, cfg):
 class SweepResult:
     values: dict          # name -> (M,)
     times: np.ndarray     # (F + 1,)
-    frames: dict          # position/velocity/density -> (M, F + 1, N, ...)
+    frames: dict          # position/velocity/density/pressure(/energy) -> (M, F + 1, N, ...)
     flags: np.ndarray     # (M,) uint8, simulate.FLAGS bits
     wall_crossing: np.ndarray  # (M,) bool
     summary: np.ndarray   # (M,)
@@ -135,7 +135,7 @@ class SweepResult:
     #: (M,) the largest dt / (the member's own time-step limit) over its frames: members
     #: share the scene's dt, which a member with more viscosity or sound speed can exceed
     dt_ratio: np.ndarray = None
-    mass: np.ndarray = None  # (N,), the same for every member (a sweep varies Params)
+    mass: np.ndarray = None  # (N,) shared, or (M, N) where the members' constants set it
     kind: np.ndarray = None  # (N,) int8, 0 = fluid
 
 
@@ -368,7 +368,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
-        carry, nbb = vfirst(prm_b, sc.recipe if per_member else st0, nbrs)
+        carry, nbb = vfirst(prm_b, sc.current_recipe if per_member else st0, nbrs)
         # ahead of time, so compile and run times are separate (sharded too)
         vframe = frame.lower(carry, nbb, prm_b, 0).compile()
     compile_s = time.perf_counter() - t0
@@ -456,8 +456,15 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
                        rebuild_every=cfg.rebuild_every, dt_ratio=dt_ratio,
-                       mass=np.asarray(carry.state.m)[:m] if per_member else np.asarray(st0.m),
+                       mass=_masses(carry.state.m, m) if per_member else np.asarray(st0.m),
                        kind=np.asarray(st0.kind, np.int8))
+
+
+def _masses(m_b, m: int) -> np.ndarray:
+    """(N,) when every member has the same masses (a swept gamma-law gamma or h_factor
+    leaves them alone), else (M, N) (a hydrostatic block under a swept c0)."""
+    m_b = np.asarray(m_b)[:m]
+    return m_b[0] if np.all(m_b == m_b[:1]) else m_b
 
 
 #: a member whose dt / limit exceeds this is reported (as a Simulation with check_dt)

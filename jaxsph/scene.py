@@ -203,7 +203,15 @@ class Scene:
         if params is None or self.recipe is None:
             return self.state
         from .initial import initial_state
-        return initial_state(self.recipe, params, self.cfg)
+        return initial_state(self.current_recipe, params, self.cfg)
+
+    @property
+    def current_recipe(self):
+        """The recipe around this scene's ``state`` (which a script may have replaced,
+        e.g. with a perturbed velocity): the constants' effects are applied to it."""
+        if self.recipe is None or self.recipe.state is self.state:
+            return self.recipe
+        return dataclasses.replace(self.recipe, state=self.state)
 
     @property
     def n_particles(self) -> int:

@@ -60,6 +60,11 @@ def test_the_state_is_the_scene_files_with_those_constants(case, sets, changes, 
     assert moved == (["rho", "m"] if case == TANK else ["u", "h"])
     assert initial.reads(sc.recipe, sc.cfg) == (
         {"rho0", "c0", "gamma"} if case == TANK else {"gamma", "h_factor"})
+    # a script's own state (here a velocity) is kept; the constants act on it
+    kick = dataclasses.replace(sc, state=dataclasses.replace(sc.state, v=sc.state.v + 0.01))
+    st = kick.initial_state(_with(sc, **changes))
+    assert np.array_equal(np.asarray(st.v), np.asarray(kick.state.v))
+    assert _close(st.rho, other.state.rho, rtol)
     tg = load(os.path.join(ROOT, "cases", "taylor_green_2d.toml"))  # nothing to follow
     assert initial.reads(tg.recipe, tg.cfg) == frozenset()
 
@@ -105,6 +110,8 @@ def test_sweep_members_start_from_the_state_their_constants_give():
     c0 = float(sc.params.c0)
     r = sweep.run_sweep(sc, {"c0": np.array([c0, 1.5 * c0])})
     assert r.flags.tolist() == [0, 0] and r.mass.shape == (2, sc.n_particles)
+    # masses the members share are written once, as jaxsph run's (N,)
+    assert sweep._masses(np.ones((3, 4)), 2).shape == (4,)
     for i, c in enumerate((c0, 1.5 * c0)):
         own = load(TANK, sets + [f"eos.c0={c!r}"], t_end=0.005)
         np.testing.assert_allclose(r.mass[i], np.asarray(own.state.m), rtol=1e-14)
@@ -144,7 +151,8 @@ def test_a_fitted_gamma_starts_from_the_blocks_pressures(tmp_path):
             problem.load(f)
 
 
-def test_a_fits_gradient_through_the_initial_state_matches_central_differences(tmp_path):
+def test_a_fits_gradient_through_the_initial_state_matches_central_differences(tmp_path,
+                                                                               monkeypatch):
     """d loss / d gamma of a calibration (the tube's density and pressure profiles after
     ~20 steps): gamma acts through the EOS and through u0 = p / ((gamma - 1) rho), and
     the reverse-mode gradient equals central differences of the loss to 1e-5 (float64,
@@ -162,3 +170,10 @@ def test_a_fits_gradient_through_the_initial_state_matches_central_differences(t
     fd = (float(loss(g0 + eps)) - float(loss(g0 - eps))) / (2 * eps)
     assert ad < 0  # gamma below the twin's 1.6: the loss falls towards it
     assert ad == pytest.approx(fd, rel=1e-5)
+    # the u0 dependence is a real part of it: with the state held at the scene's u0 the
+    # gradient is another (the FD check alone would pass either way)
+    from jaxsph.scene import Scene
+    monkeypatch.setattr(Scene, "initial_state", lambda self, params=None: self.state)
+    held = problem.load(f)
+    ad_held = float(jax.grad(lambda g: held.loss_fn({"gamma": g})[0])(jnp.asarray(g0)))
+    assert abs(ad_held - ad) > 0.1 * abs(ad), (ad, ad_held)

@@ -203,8 +203,11 @@ IGNORED = [
     (TWIN_A + PTS + '[loss]\ntype = "l2"\ndelta = 0.1', "loss.delta: the l2 loss has no 'delta'"),
 ]
 #: the tube's 4-row end walls hold variable h up to h_factor 2.0 (the scene file refuses 2.2)
-BAD.append(('[parameters]\nh_factor = { initial = 2.0, upper = 2.2 }',
-            "parameters.h_factor: upper: h_factor 2.2 needs 5 rows of dummy particles"))
+BAD += [('[parameters]\nh_factor = { initial = 2.0, upper = 2.2 }',
+         "parameters.h_factor: upper: h_factor 2.2 needs 5 rows of dummy particles"),
+        ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 0.6, '
+         'h_factor = 2.6 }\n[observable]\npoints = { lo = -0.4, hi = 0.4, n = 5 }',
+         "reference.twin.h_factor: h_factor 2.6 needs 6 rows of dummy particles")]
 #: a constant-h Taylor-Green scene: h_factor above h_max/dx (1.3) would miss pairs
 TG_BAD = [
     ('[parameters]\nh_factor = { initial = 1.4 }', "parameters.h_factor: initial: "
@@ -220,7 +223,7 @@ TG_BAD = [
 
 @pytest.mark.parametrize("body,message", BAD + TG_BAD + IGNORED,
                          ids=["name", "bounds", "csv", "unread", "negative_lower",
-                              "negative_initial", "initial_on_limit", "front_1d", "h_walls",
+                              "negative_initial", "initial_on_limit", "front_1d", "h_walls", "twin_h_walls",
                               "h_initial",
                               "h_upper", "grid_2d", "key_typo", "bound_typo", "output_typo",
                               "twin_unread", "twin_negative", "vy_in_1d", "probe_points",
@@ -295,6 +298,13 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
         assert why in r.stderr and "iter " not in r.stderr, r.stderr
     assert earlier.read_text() == "an earlier fit's history"
+    # the file's own [output] history too, before anything is loaded or run (it was
+    # refused after the twin reference had run: minutes for a dam break)
+    g = tmp_path / "g.toml"
+    g.write_text(f.read_text() + f'[output]\nhistory = "{earlier}"\n[loss]\ntype = "l3"\n')
+    r = _calibrate_cli(str(g))
+    assert r.returncode == 2 and r.stderr.splitlines() == [
+        f"jaxsph: error: {earlier}: output file exists; pass --overwrite to replace it"]
     r = _calibrate_cli(str(f), "--t-end", "0.001", "--iterations", "0", "--history",
                        str(earlier), "--overwrite")
     assert r.returncode == 0, r.stderr
