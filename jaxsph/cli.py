@@ -98,6 +98,7 @@ def _info(sc) -> str:
         f"terms        {', '.join(c.effects)}",
         *_wall_lines(sc, kinds),
         f"constants    {_constants(sc)}",
+        *_initial_lines(sc),
         f"time         t_end {sc.t_end:.6g}, {sc.n_frames} frames, {sc.steps_per_frame} steps per "
         f"frame, dt {sc.dt:.6g}",
         "dt limits    " + ", ".join(f"{k} {v:.6g}" for k, v in sc.limits.items()
@@ -131,6 +132,20 @@ def _wall_lines(sc, kinds) -> list:
     if passes:
         out.append("compiled: " + ", ".join(passes))
     return [("walls        " if i == 0 else "             ") + t for i, t in enumerate(out)]
+
+
+def _initial_lines(sc) -> list:
+    """An 'initial' line when constants also set the initial state (a sweep member or
+    a fitted iterate with another value starts from another state)."""
+    from .initial import depends
+    why = depends(sc.recipe, sc.cfg) if sc.recipe is not None else {}
+    if not why:
+        return []
+    groups = {}  # reason -> names, in order
+    for n, w in why.items():
+        groups.setdefault(w, []).append(n)
+    return ["initial      set by " + "; ".join(f"{', '.join(ns)} ({w})"
+                                             for w, ns in groups.items())]
 
 
 def _constants(sc) -> str:

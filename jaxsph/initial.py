@@ -29,7 +29,7 @@ import numpy as np
 
 from .state import Config, Params, State
 
-__all__ = ["Recipe", "recipe", "initial_state", "reads"]
+__all__ = ["Recipe", "recipe", "initial_state", "depends", "reads"]
 
 
 @jax.tree_util.register_dataclass
@@ -112,15 +112,21 @@ def initial_state(r: Recipe, params: Params, cfg: Config) -> State:
     return dataclasses.replace(r.state, rho=rho, m=m, u=u, h=h)
 
 
+def depends(r: Recipe, cfg: Config) -> dict:
+    """The Params leaves the initial state depends on in this scene, each with the
+    fields it sets (``jaxsph info``'s 'initial' line)."""
+    out = {}
+    hydro = np.asarray(r.hydro) > 0
+    for name in ("c0", "rho0", "gamma"):  # a hydrostatic block's own value overrides
+        if np.any(np.isnan(np.asarray(getattr(r, name))[hydro])):
+            out[name] = "hydrostatic density and mass"
+    if r.state.u is not None and np.any(~np.isnan(np.asarray(r.p))):
+        out["gamma"] = "u = p / ((gamma - 1) rho) from the blocks' pressure"
+    if r.state.h is not None and cfg.smoothing == "variable":
+        out["h_factor"] = "variable h"
+    return out
+
+
 def reads(r: Recipe, cfg: Config) -> frozenset:
     """The Params leaves the initial state depends on in this scene."""
-    out = set()
-    if bool(np.any(np.asarray(r.hydro) > 0)):
-        for name in ("rho0", "c0", "gamma"):
-            if bool(np.any(np.isnan(np.asarray(getattr(r, name))[np.asarray(r.hydro) > 0]))):
-                out.add(name)
-    if r.state.u is not None and bool(np.any(~np.isnan(np.asarray(r.p)))):
-        out.add("gamma")
-    if r.state.h is not None and cfg.smoothing == "variable":
-        out.add("h_factor")
-    return frozenset(out)
+    return frozenset(depends(r, cfg))

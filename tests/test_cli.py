@@ -69,6 +69,18 @@ def test_info_lists_terms_and_limits(capsys):
     assert const.startswith("constants    h_factor 1.3, c0 10, rho0 1, gamma 7, mu 0.01, dt ")
     assert "alpha" not in const and "beta" not in const
     assert "walls" not in out
+    assert "initial " not in out  # no constant sets its initial state
+
+
+@pytest.mark.parametrize("case,line", [
+    ("hydrostatic_tank_2d", "initial      set by c0, rho0, gamma (hydrostatic density and mass)"),
+    ("sod_shock_tube_1d", "initial      set by gamma (u = p / ((gamma - 1) rho) from the "
+                          "blocks' pressure); h_factor (variable h)")])
+def test_info_names_the_constants_that_set_the_initial_state(capsys, case, line):
+    """What a sweep member or a fitted iterate with another value starts from differs
+    (jaxsph.initial): info says which constants do that, and why."""
+    assert main(["info", os.path.join(ROOT, "cases", case + ".toml")]) == 0
+    assert line in capsys.readouterr().out.splitlines()
 
 
 def test_info_lists_wall_models_ghost_planes_and_their_passes(tmp_path, capsys):
