@@ -104,7 +104,7 @@ def test_sweep_members_start_from_the_state_their_constants_give():
     """A c0 sweep of the hydrostatic tank: each member equals a run of the scene file
     with that c0 (its own hydrostatic density and masses) at the sweep's dt, to 1e-10.
     Before, every member started from the scene's density, built for its own c0: at
-    1.5 c0 that is 0.3% too dense at the bottom, and the tank rang."""
+    1.5 c0 that is 0.52% too dense at the bottom: out of hydrostatic balance."""
     sets = F64 + ["time.output_every=0.005"]
     sc = load(TANK, sets, t_end=0.005)
     c0 = float(sc.params.c0)
