@@ -70,8 +70,11 @@ def recipe(blocks, state: State, params: Params, dim: int, needs_energy: bool) -
                                            for b in blocks]), f)
 
     nan = float("nan")
-    hyd = lambda b, k: nan if b.hydrostatic is None or b.hydrostatic[k] is None \
-        else b.hydrostatic[k]  # noqa: E731
+
+    def hyd(b, k):  # the block's own hydrostatic constant k, NaN: the scene's [eos]
+        own = None if b.hydrostatic is None else b.hydrostatic[k]
+        return nan if own is None else own
+
     return Recipe(
         state=state, params=params,
         hydro=per_particle(lambda b: float(b.hydrostatic is not None)),
