@@ -33,7 +33,7 @@ import optax
 
 from .transforms import Transform, identity
 
-__all__ = ["Fit", "calibrate", "report", "OPTIMIZERS", "optimizer"]
+__all__ = ["Fit", "StartError", "calibrate", "report", "OPTIMIZERS", "optimizer"]
 
 #: optax optimisers by name: (learning_rate) -> GradientTransformation
 OPTIMIZERS = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw,
@@ -54,6 +54,10 @@ def optimizer(name: str, learning_rate: float):
     if not learning_rate > 0:
         raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
     return OPTIMIZERS[name](learning_rate)
+
+
+class StartError(ValueError):
+    """A start the fit cannot move: next to its bound, d theta / dz ~ 0."""
 
 
 @dataclass
@@ -115,7 +119,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     for n in names:  # a start next to a bound: d theta/dz ~ 0 (float32: z = +-inf)
         slope = float(jax.grad(lambda v: tr[n].forward(v))(z[n]))
         if not (math.isfinite(float(z[n])) and slope > 1e-6 * max(1.0, abs(theta0[n]))):
-            raise ValueError(f"{n}: the initial value {theta0[n]!r} is too close to its bound "
+            raise StartError(f"{n}: the initial value {theta0[n]!r} is too close to its bound "
                              f"for {jnp.dtype(dtype).name} (d {n}/dz = {slope:.3g}: the fit "
                              f"could not move it); start further inside")
     opt = opt or optax.adam(0.05)

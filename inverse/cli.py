@@ -101,7 +101,7 @@ def _calibrate(args) -> int:
                                       opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
                                       iterations=pb.iterations, log=log,
                                       interrupted=lambda: bool(stops), **pb.stop)
-        except ValueError as e:  # a start the fit could not move (next to its bound)
+        except calibrate.StartError as e:  # a start the fit could not move (its bound)
             return _err(f"{args.calibration}: parameters.{e}")
         if stops:
             log(f"\njaxsph: stopped by {signal.Signals(stops[0]).name} after iteration "

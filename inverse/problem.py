@@ -418,6 +418,14 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             raise CalibrationError("a Riemann reference has fields rho, vx, p, u",
                                    file=file, key="observable.field") from None
     ref = jnp.asarray(values_ref, prm0.alpha.dtype)
+    if src == "csv":  # one value per coordinate: the observable must give as many
+        got = jax.eval_shape(lambda th: predict(th)[0], theta0).shape
+        if got != ref.shape:
+            raise CalibrationError(
+                f"the reference holds {ref.shape[0]} values (one per row), the {kind} "
+                f"observable gives {int(np.prod(got))} ({len(fields)} field(s) x "
+                f"{int(np.prod(got)) // max(len(fields), 1)} point(s) or times): a CSV "
+                f"reference goes with one field", file=file, key="reference.csv")
 
     # ---- loss, optimiser, output
     ltab = raw.get("loss", {})

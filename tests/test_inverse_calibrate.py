@@ -439,13 +439,17 @@ INPUT = [  # (calibration body, reference CSV text, message); tracebacks or sile
      "give the probe's 1 coordinates"),
     ('[reference]\ntwin = { alpha = 0.6 }\n[observable]\npoints = { lo = 5.0, hi = 6.0, n = 3 }',
      None, "observable.points: ", "point [5.0] is outside the domain"),
+    # a CSV holds one value per row: two fields gave a loss error under 'parameters.',
+    # after compiling
+    ('[reference]\ncsv = "r.csv"\n[observable]\nfield = ["rho", "vx"]', CSV_OK, "reference.csv: ",
+     "the reference holds 3 values (one per row), the profile observable gives 6"),
 ]
 
 
 @pytest.mark.parametrize("body,csv,key,message", INPUT,
                          ids=["csv_empty", "csv_nan", "scale_scalar", "scale_zero",
                               "columns_one", "history_number", "probe_point_dim",
-                              "points_outside"])
+                              "points_outside", "csv_two_fields"])
 def test_bad_reference_or_observable_input_is_named(tmp_path, body, csv, key, message):
     """The audit's inputs that gave a traceback (empty CSV, scale = 2.0, one column, a
     number as the history, a 2D probe point in 1D) or a fit of nothing (a NaN in the
