@@ -195,6 +195,9 @@ def _sweep(args) -> int:
             return _err(str(e))
         sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)
     print(sweep.summary_table(r))
+    advice = sweep.dt_advice(r, sc)
+    if advice:
+        log(f"jaxsph: {advice}")
     grown = f", grown {r.reallocations} time(s)" if r.reallocations else ""
     log(f"jaxsph: {m} members on {r.devices} device(s), {r.member_batch} per vmapped batch, "
         f"neighbour capacity {r.capacity}{grown}: compile {r.compile_s:.2f} s, "

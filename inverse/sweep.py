@@ -41,7 +41,7 @@ from . import observables
 from .problem import PARAM_NAMES, suggest
 
 __all__ = ["parse_param", "grid", "SUMMARIES", "SweepResult", "run_sweep", "check_values",
-           "write_hdf5", "summary_table", "split_cpu", "clear_caches"]
+           "write_hdf5", "summary_table", "dt_advice", "split_cpu", "clear_caches"]
 
 
 class SweepError(ValueError):
@@ -478,6 +478,27 @@ def member_flags(r: SweepResult, i: int) -> str:
     if r.dt_ratio is not None and r.dt_ratio[i] > 1 + DT_TOLERANCE:
         parts.append(f"dt {r.dt_ratio[i]:.2f}x its time-step limit")
     return ", ".join(parts) or "ok"
+
+
+def dt_advice(r: SweepResult, sc) -> str | None:
+    """What to do when members ran above their own time-step limit (they share the
+    scene's dt, set for its own constants): the setting that divides dt by the worst
+    ratio, which keeps them all within it over the states they went through (time.cfl
+    where the scene's dt is automatic, else time.dt); or None."""
+    if r.dt_ratio is None:
+        return None
+    over = r.dt_ratio > 1 + DT_TOLERANCE
+    if not np.any(over):
+        return None
+    worst = float(np.max(r.dt_ratio))
+    t = sc.raw.get("time", {})
+    if t.get("dt", "auto") == "auto":  # dt = cfl x the scene's own limit
+        fix = f"--set time.cfl={float(t.get('cfl', 1.0)) / worst:.4g}"
+    else:
+        fix = f"--set time.dt={sc.dt / worst:.4g}"
+    return (f"{int(np.sum(over))} member(s) ran above their own time-step limit (up to "
+            f"{worst:.3g}x): their frames are not to be trusted; {fix} (dt / {worst:.3g}) "
+            f"would keep every member within it")
 
 
 def summary_table(r: SweepResult) -> str:

@@ -256,6 +256,18 @@ def test_members_report_dt_against_their_own_time_step_limit():
     r = sweep.run_sweep(sc, {"alpha": np.array([1.0, 6.0]), "beta": np.array([2.0, 20.0])})
     assert r.dt_ratio[0] <= 1.0 < r.dt_ratio[1]
     assert "time-step limit" in sweep.member_flags(r, 1) and sweep.member_flags(r, 0) == "ok"
+    # and what would hold them all: dt over the worst ratio (the tube's dt is cfl 0.5 x
+    # its limit); the advice run keeps both members within their limits
+    advice = sweep.dt_advice(r, sc)
+    assert advice.startswith("1 member(s) ran above their own time-step limit")
+    fix = f"time.cfl={0.5 / r.dt_ratio[1]:.4g}"
+    assert f"--set {fix} " in advice
+    assert sweep.dt_advice(dataclasses.replace(r, dt_ratio=r.dt_ratio[:1]), sc) is None
+    held = sweep.run_sweep(load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"),
+                                tiny + [fix], t_end=0.02),
+                           {"alpha": np.array([1.0, 6.0]), "beta": np.array([2.0, 20.0])},
+                           keep_frames=False)
+    assert np.all(held.dt_ratio <= 1.0 + sweep.DT_TOLERANCE), held.dt_ratio
     p = dataclasses.replace(sc.params, alpha=jnp.asarray(6.0), beta=jnp.asarray(20.0))
     sim = Simulation(sc.cfg, sc.state, p, t_frame=sc.t_frame, n_frames=sc.n_frames,
                      steps_per_frame=sc.steps_per_frame, check_dt=True, dt_tolerance=10.0,
