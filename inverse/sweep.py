@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 import os
 from dataclasses import dataclass
 
@@ -480,6 +481,12 @@ def member_flags(r: SweepResult, i: int) -> str:
     return ", ".join(parts) or "ok"
 
 
+def _down4(v: float) -> float:
+    """``v`` to 4 significant digits, rounded down (a time step rounded up could miss)."""
+    scale = 10.0 ** (math.floor(math.log10(v)) - 3)
+    return math.floor(v / scale) * scale
+
+
 def dt_advice(r: SweepResult, sc) -> str | None:
     """What to do when members ran above their own time-step limit (they share the
     scene's dt, set for its own constants): the setting that divides dt by the worst
@@ -493,9 +500,9 @@ def dt_advice(r: SweepResult, sc) -> str | None:
     worst = float(np.max(r.dt_ratio))
     t = sc.raw.get("time", {})
     if t.get("dt", "auto") == "auto":  # dt = cfl x the scene's own limit
-        fix = f"--set time.cfl={float(t.get('cfl', 1.0)) / worst:.4g}"
+        fix = f"--set time.cfl={_down4(float(t.get('cfl', 1.0)) / worst):.4g}"
     else:
-        fix = f"--set time.dt={sc.dt / worst:.4g}"
+        fix = f"--set time.dt={_down4(sc.dt / worst):.4g}"
     return (f"{int(np.sum(over))} member(s) ran above their own time-step limit (up to "
             f"{worst:.3g}x): their frames are not to be trusted; {fix} (dt / {worst:.3g}) "
             f"would keep every member within it")

@@ -12,7 +12,9 @@ A sweep member or a fitted iterate with another c0, rho0, gamma or h_factor must
 from the state the scene file would give with those constants, else it starts out of
 balance or with another initial pressure.  Measured: the hydrostatic tank at 2 c0,
 started from the state built for c0, reached max|v| = 0.09 sqrt(g H) within 0.05 s;
-from its own state 0.0016 sqrt(g H).  :func:`recipe` keeps what the loader used; :func:`initial_state` rebuilds the
+from its own state 0.0016 sqrt(g H).
+
+:func:`recipe` keeps what the loader used; :func:`initial_state` rebuilds the
 state from it for any :class:`~jaxsph.state.Params`, traced: ``jax.grad`` and
 ``jax.vmap`` see the dependence.  At the scene's own constants it returns the scene's
 state exactly: each field is the scene's value plus f(params) - f(scene params).

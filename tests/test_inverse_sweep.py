@@ -260,8 +260,9 @@ def test_members_report_dt_against_their_own_time_step_limit():
     # its limit); the advice run keeps both members within their limits
     advice = sweep.dt_advice(r, sc)
     assert advice.startswith("1 member(s) ran above their own time-step limit")
-    fix = f"time.cfl={0.5 / r.dt_ratio[1]:.4g}"
-    assert f"--set {fix} " in advice
+    fix = advice.split("--set ")[1].split(" ")[0]
+    cfl = float(fix.split("=")[1])
+    assert fix.startswith("time.cfl=") and 0.999 * 0.5 / r.dt_ratio[1] <= cfl <= 0.5 / r.dt_ratio[1]
     assert sweep.dt_advice(dataclasses.replace(r, dt_ratio=r.dt_ratio[:1]), sc) is None
     held = sweep.run_sweep(load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"),
                                 tiny + [fix], t_end=0.02),
