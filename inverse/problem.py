@@ -22,7 +22,7 @@ from jaxsph import dependence, eos, expr
 from jaxsph.exact import sample as riemann_sample
 from jaxsph.scene import SceneError, load as load_scene
 from jaxsph.simulate import CHECKPOINTS
-from jaxsph.state import DOMAIN_FLOOR, DOMAIN_TESTS, PARAM_DOMAINS, Params
+from jaxsph.state import DOMAINS, PARAM_DOMAINS, Params, domain_error
 
 from . import losses, observables
 from .calibrate import OPTIMIZERS
@@ -259,16 +259,15 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             raise CalibrationError(f"bounds: lower {lo} must be below upper {hi}",
                                    file=file, key=key)
         if name in PARAM_DOMAINS and "perturb" not in spec:  # fit where the model is physical
-            own = eos.EOS[cfg.eos].domains.get(name)  # narrower with this EOS
-            dom = own or PARAM_DOMAINS[name]
-            floor = DOMAIN_FLOOR[dom]
+            dom = eos.domain(cfg.eos, name)  # narrower with some EOSs (gamma-law gamma)
+            floor, _, what = DOMAINS[dom]
             if lo is not None and lo < floor:
-                where = f" with the {cfg.eos!r} EOS" if own else ""
-                raise CalibrationError(f"lower: {name} must be {DOMAIN_TESTS[dom][1]} (as in a "
-                                       f"scene file{where}), so its lower bound too, got "
-                                       f"{lo:g}", file=file, key=key)
+                where = f" with the {cfg.eos!r} EOS" if dom != PARAM_DOMAINS[name] else ""
+                raise CalibrationError(f"lower: {name} must be {what} (as in a scene "
+                                       f"file{where}), so its lower bound too, got {lo:g}",
+                                       file=file, key=key)
             for b, bn in ((hi, "upper"), (init, "initial")):
-                why = b is not None and b != float("inf") and eos.domain_error(cfg.eos, name, b)
+                why = b is not None and b != float("inf") and domain_error(name, b, dom)
                 if why:
                     raise CalibrationError(f"{bn}: {why}", file=file, key=key)
             if lo is None:  # theta = floor + softplus(z) > floor (or upper - (...))

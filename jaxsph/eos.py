@@ -26,7 +26,7 @@ from typing import Callable, Mapping, NamedTuple, Optional
 import jax.numpy as jnp
 
 __all__ = ["EquationOfState", "EOS", "WEAKLY_COMPRESSIBLE", "get", "sound_speed_rule",
-           "domain_error"]
+           "domain", "domain_error"]
 
 #: the EOSs of a weakly compressible liquid (a reference density and sound speed c0;
 #: the density stays within a few percent of rho0); the others are gases
@@ -110,12 +110,17 @@ def get(name: str) -> EquationOfState:
         raise KeyError(f"unknown EOS {name!r}; known: {', '.join(EOS)}") from None
 
 
+def domain(eos_name: str, name: str) -> Optional[str]:
+    """Where the constant ``name`` is physical with the EOS ``eos_name``: its
+    :data:`jaxsph.state.PARAM_DOMAINS` entry, narrowed by the EOS's ``domains``."""
+    from .state import PARAM_DOMAINS
+    return EOS[eos_name].domains.get(name, PARAM_DOMAINS.get(name))
+
+
 def domain_error(eos_name: str, name: str, value) -> Optional[str]:
-    """Why ``value`` is outside the range where the constant ``name`` is physical with
-    the EOS ``eos_name`` (:data:`jaxsph.state.PARAM_DOMAINS`, narrowed by the EOS's
-    ``domains``), or None."""
+    """Why ``value`` is outside :func:`domain` (``eos_name``, ``name``), or None."""
     from .state import domain_error as _domain_error
-    return _domain_error(name, value, EOS[eos_name].domains.get(name))
+    return _domain_error(name, value, domain(eos_name, name))
 
 
 def sound_speed_rule(rule: str, *, v_max: float | None = None, g: float | None = None,

@@ -189,8 +189,8 @@ class Scene:
         thin = _thin_dummy_wall(self.blocks, get_kernel(self.cfg.kernel).kappa,
                                 self.cfg.h_max, h_factor, self.cfg.smoothing)
         if thin:
-            i, b, reach = thin
-            return (f"h_factor {h_factor:.6g} needs {math.ceil(reach / b.dx - 1e-9)} rows of "
+            i, b, reach, need = thin
+            return (f"h_factor {h_factor:.6g} needs {need} rows of "
                     f"dummy particles in block[{i}] ({b.name!r}) to fill kappa h = "
                     f"{reach:.4g}; it has {b.layers}")
         return None
@@ -589,8 +589,7 @@ def _build(raw: dict, file: str) -> Scene:
     kappa = get_kernel(kernel).kappa
     thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
     if thin:
-        i, b, reach = thin
-        need = math.ceil(reach / b.dx - 1e-9)
+        i, b, reach, need = thin
         fix = f"use layers = {need}" if "layers" in blocks_raw[i] or blocks_raw[i].get(
             "shape") == "frame" else f"make the box {need} rows of dx thick"
         raise SceneError(f"{b.layers} rows of dummy particles (depth {b.layers * b.dx:.4g}) "
@@ -888,14 +887,14 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
 
 
 def _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing):
-    """(index, block, kappa h) of the first dummy wall thinner than the kernel support it
-    must fill, or None: kappa h_max (constant h), or kappa times the initial h of its
-    own spacing, h_factor dx (variable h; the flow may raise it later)."""
+    """(index, block, kappa h, rows needed) of the first dummy wall thinner than the
+    kernel support it must fill, or None: kappa h_max (constant h), or kappa times the
+    initial h of its own spacing, h_factor dx (variable h; the flow may raise it later)."""
     for i, b in enumerate(blocks):
         reach = kappa * (h_max if smoothing == "constant" else h_factor * b.dx)
         if (b.layers is not None and b.model.type == "dummy"
                 and b.layers * b.dx < reach * (1 - 1e-9)):
-            return i, b, reach
+            return i, b, reach, math.ceil(reach / b.dx - 1e-9)
     return None
 
 

@@ -63,16 +63,16 @@ CHECKPOINTS = ("none", "step", "block", "nested")
 #: overflows stops the run (particles clumping; the rule and its measurements:
 #: :meth:`Simulation._grow`) ...
 MAX_NEIGHBOUR_GROWTH = {"liquid": 4.0, "gas": 32.0}
+#: ... as does an overflow after this many re-allocations in the run ...
+MAX_REALLOCATIONS = 8
+#: ... or after this many within one frame
+MAX_FRAME_REALLOCATIONS = 3
 
 
 def default_neighbour_growth(cfg) -> float:
     """The clumping bound for ``cfg``'s EOS (:data:`MAX_NEIGHBOUR_GROWTH`), used where
     the scene gives no ``guards.max_neighbour_growth``."""
     return MAX_NEIGHBOUR_GROWTH["liquid" if cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE else "gas"]
-#: ... as does an overflow after this many re-allocations in the run ...
-MAX_REALLOCATIONS = 8
-#: ... or after this many within one frame
-MAX_FRAME_REALLOCATIONS = 3
 
 
 def describe_flags(flags: int) -> str:

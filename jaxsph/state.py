@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["State", "Params", "Config", "FLUID", "WALL", "replace", "PARAM_DOMAINS",
-           "domain_error"]
+           "domain_error", "DOMAINS"]
 
 #: ``State.kind`` codes.  0 is fluid; k >= 1 is a wall particle of ``Config.walls[k-1]``
 #: (fixed in space; its velocity is the wall's prescribed velocity).
@@ -127,26 +127,24 @@ PARAM_DOMAINS = {
 }
 
 
-#: domain -> (test, what the message says); 'above_one' is gamma of the gamma-law EOS
-#: and the domain's lower limit
-DOMAIN_TESTS = {"positive": (lambda v: v > 0, "positive"),
-                "nonneg": (lambda v: v >= 0, ">= 0"),
-                "above_one": (lambda v: v > 1, "> 1")}
-DOMAIN_FLOOR = {"positive": 0.0, "nonneg": 0.0, "above_one": 1.0}
+#: domain -> (floor, whether the floor itself is inside, what the message says);
+#: 'above_one' is gamma of the gamma-law EOS (:attr:`jaxsph.eos.EquationOfState.domains`)
+DOMAINS = {"positive": (0.0, False, "positive"), "nonneg": (0.0, True, ">= 0"),
+           "above_one": (1.0, False, "> 1")}
 
 
 def domain_error(name: str, value, domain: Optional[str] = None) -> Optional[str]:
     """Why ``value`` (a number or array) is outside ``name``'s :data:`PARAM_DOMAINS` (or
-    ``domain``, a key of :data:`DOMAIN_TESTS`), or None where it is inside (or ``name``
-    has no domain)."""
+    ``domain``, a key of :data:`DOMAINS`), or None where it is inside (or ``name`` has no
+    domain)."""
     dom = domain or PARAM_DOMAINS.get(name)
     v = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(v)):
         return f"{name} must be finite, got {v[~np.isfinite(v)].flat[0]}"
     if dom is None:
         return None
-    test, what = DOMAIN_TESTS[dom]
-    bad = v[~test(v)]
+    floor, closed, what = DOMAINS[dom]
+    bad = v[~((v >= floor) if closed else (v > floor))]
     if bad.size:
         return f"{name} must be {what}, got {bad.flat[0]:g}"
     return None
