@@ -63,7 +63,7 @@ def continuity(ctx) -> Contribution:
 
 def diffusion(ctx) -> Contribution:
     coef = 2.0 * ctx.params.delta * ctx.h_mean * ctx.params.c0
-    return Contribution(rho=coef * (ctx.i("rho") - ctx.j("rho")) * ctx.F * ctx.j("m") / ctx.j("rho"))
+    return Contribution(rho=coef * (ctx.i("rho") - ctx.j("rho")) * ctx.F * ctx.j("vol"))
 
 
 def solve_h_and_density(pairs, kern, m, h0, params, cfg):

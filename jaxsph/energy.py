@@ -33,19 +33,17 @@ def _pi(ctx):
 def _asymmetric(ctx):
     mj, vr = ctx.j("m"), ctx.vr
     if ctx.cfg.grad_h:
-        pw = ctx.i("p") / (ctx.i("omega") * ctx.i("rho") ** 2) * ctx.F_i
+        pw = ctx.i("p_omega_rho2") * ctx.F_i
         return mj * (pw + 0.5 * _pi(ctx) * ctx.F) * vr
-    return mj * (ctx.i("p") / ctx.i("rho") ** 2 + 0.5 * _pi(ctx)) * ctx.F * vr
+    return mj * (ctx.i("p_rho2") + 0.5 * _pi(ctx)) * ctx.F * vr
 
 
 def _symmetric(ctx):
     mj, vr = ctx.j("m"), ctx.vr
     if ctx.cfg.grad_h:
-        pw = (ctx.i("p") / (ctx.i("omega") * ctx.i("rho") ** 2) * ctx.F_i
-              + ctx.j("p") / (ctx.j("omega") * ctx.j("rho") ** 2) * ctx.F_j)
+        pw = ctx.i("p_omega_rho2") * ctx.F_i + ctx.j("p_omega_rho2") * ctx.F_j
         return 0.5 * mj * (pw + _pi(ctx) * ctx.F) * vr
-    return 0.5 * mj * (ctx.i("p") / ctx.i("rho") ** 2 + ctx.j("p") / ctx.j("rho") ** 2
-                       + _pi(ctx)) * ctx.F * vr
+    return 0.5 * mj * (ctx.i("p_rho2") + ctx.j("p_rho2") + _pi(ctx)) * ctx.F * vr
 
 
 FORMS = {"asymmetric": _asymmetric, "symmetric": _symmetric}

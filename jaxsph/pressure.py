@@ -10,6 +10,8 @@ Symbols: ``m_j`` mass, ``p`` pressure, ``rho`` density, ``grad_i W_ij = F_ij x_i
 * with grad-h terms (Price 2012, eq. 3.12), each particle's own h:
       dv_i/dt = - sum_j m_j [p_i/(Omega_i rho_i^2) grad_i W_ij(h_i)
                               + p_j/(Omega_j rho_j^2) grad_i W_ij(h_j)]
+
+The per-particle factors (p/rho^2, 1/rho) are gathered (``terms.PARTICLE_FIELDS``).
 """
 from __future__ import annotations
 
@@ -19,11 +21,11 @@ __all__ = ["pressure", "FORMS"]
 
 
 def _over_rho_squared(ctx):
-    return ctx.i("p") / ctx.i("rho") ** 2 + ctx.j("p") / ctx.j("rho") ** 2
+    return ctx.i("p_rho2") + ctx.j("p_rho2")  # p_i/rho_i^2 + p_j/rho_j^2
 
 
 def _over_rho_product(ctx):
-    return (ctx.i("p") + ctx.j("p")) / (ctx.i("rho") * ctx.j("rho"))
+    return (ctx.i("p") + ctx.j("p")) * ctx.i("inv_rho") * ctx.j("inv_rho")
 
 
 FORMS = {"over_rho_squared": _over_rho_squared, "over_rho_product": _over_rho_product}
@@ -32,7 +34,6 @@ FORMS = {"over_rho_squared": _over_rho_squared, "over_rho_product": _over_rho_pr
 def pressure(ctx) -> Contribution:
     mj = ctx.j("m")
     if ctx.cfg.grad_h:
-        ai = ctx.i("p") / (ctx.i("omega") * ctx.i("rho") ** 2)
-        aj = ctx.j("p") / (ctx.j("omega") * ctx.j("rho") ** 2)
+        ai, aj = ctx.i("p_omega_rho2"), ctx.j("p_omega_rho2")
         return Contribution(x=-mj * (ai * ctx.F_i + aj * ctx.F_j))
     return Contribution(x=-mj * FORMS[ctx.cfg.pressure_gradient](ctx) * ctx.F)

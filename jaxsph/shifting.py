@@ -43,8 +43,7 @@ R, N = 0.2, 4
 def shifting(ctx) -> Contribution:
     kern = kernels.get(ctx.cfg.kernel)
     w_dp = kern.w(jnp.asarray(ctx.cfg.dx, ctx.W.dtype), ctx.h_mean, ctx.cfg.dim)
-    vol = ctx.j("m") / ctx.j("rho")
-    return Contribution(shift=vol * (1.0 + R * (ctx.W / w_dp) ** N) * ctx.F)
+    return Contribution(shift=ctx.j("vol") * (1.0 + R * (ctx.W / w_dp) ** N) * ctx.F)
 
 
 def _lind(state, h, params):

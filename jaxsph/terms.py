@@ -14,6 +14,14 @@ share of the rates, per pair (summed onto i once for all terms) or per particle:
 * ``shift``: coefficient of x_ij in the concentration gradient grad C_i (shifting)
 
 Fields a term does not touch stay ``None``, so nothing is computed for them.
+
+Besides the fields themselves, ``ctx.i(name)`` and ``ctx.j(name)`` gather the per-particle
+combinations in :data:`PARTICLE_FIELDS` (``p_rho2`` = p/rho^2, ``vol`` = m/rho, ...):
+computed once per particle and gathered, rather than once per pair from gathered
+factors.  On the CPU a division per pair, and the two its derivative adds, cost more
+than the gather they replace: the Taylor-Green gradient (fixed list, per-step remat)
+ran 1.05x to 1.2x faster in four paired runs (N = 2,500 and 10,000), the forward
+step the same.
 """
 from __future__ import annotations
 
@@ -23,7 +31,16 @@ from typing import Any, Optional
 
 import jax
 
-__all__ = ["Context", "Contribution"]
+__all__ = ["Context", "Contribution", "PARTICLE_FIELDS"]
+
+#: Per-particle combinations a term may gather by name, each a function of a field
+#: lookup ``f`` (i's fields, or j's where they differ, e.g. a ghost image's pressure).
+PARTICLE_FIELDS = {
+    "p_rho2": lambda f: f("p") / f("rho") ** 2,  # p / rho^2
+    "p_omega_rho2": lambda f: f("p") / (f("omega") * f("rho") ** 2),  # p / (Omega rho^2)
+    "inv_rho": lambda f: 1.0 / f("rho"),  # 1 / rho
+    "vol": lambda f: f("m") / f("rho"),  # V = m / rho
+}
 
 
 @dataclass(frozen=True)
@@ -56,19 +73,32 @@ class Context:
         self._cache: dict[tuple, Any] = {}
         self.shared: dict[str, Any] = {}
 
+    def field(self, name: str, side: str = "i"):
+        """Per-particle array ``name`` (a field or a :data:`PARTICLE_FIELDS` entry) as
+        seen from ``side``: 'j' takes the senders' own fields where they differ."""
+        key = (side + "#", name)
+        if key not in self._cache:
+            if side == "j" and name in self._j_fields:
+                a = self._j_fields[name]
+            elif name in PARTICLE_FIELDS:
+                a = PARTICLE_FIELDS[name](lambda n: self.field(n, side))
+            else:
+                a = getattr(self, name)
+            self._cache[key] = a
+        return self._cache[key]
+
     def i(self, name: str):
         """Per-particle field ``name`` gathered at i."""
         key = ("i", name)
         if key not in self._cache:
-            self._cache[key] = self.pairs.at_i(getattr(self, name))
+            self._cache[key] = self.pairs.at_i(self.field(name, "i"))
         return self._cache[key]
 
     def j(self, name: str):
         """Per-particle field ``name`` gathered at j."""
         key = ("j", name)
         if key not in self._cache:
-            a = self._j_fields[name] if name in self._j_fields else getattr(self, name)
-            self._cache[key] = self.pairs.at_j(a)
+            self._cache[key] = self.pairs.at_j(self.field(name, "j"))
         return self._cache[key]
 
     @cached_property

@@ -50,6 +50,7 @@ def artificial(ctx) -> Contribution:
 def morris(ctx) -> Contribution:
     hij = ctx.h_mean
     r2 = ctx.pairs.r2
-    coef = ctx.j("m") * 2.0 * ctx.params.mu * ctx.F * r2 / (
-        ctx.i("rho") * ctx.j("rho") * (r2 + 0.01 * hij * hij))
+    # m_j / (rho_i rho_j) = V_j / rho_i, gathered per particle (terms.PARTICLE_FIELDS)
+    coef = (ctx.j("vol") * ctx.i("inv_rho") * 2.0 * ctx.params.mu * ctx.F * r2
+            / (r2 + 0.01 * hij * hij))
     return Contribution(v=coef)

@@ -284,3 +284,33 @@ def test_normalised_summation_on_the_shock_tube():
     ex = exact.sample((1.0, 0.0, 1.0), (0.125, 0.0, 0.1), x, 0.2, gamma=1.4)["rho"]
     near = np.abs(x) < 0.35
     assert np.mean(np.abs(r - ex)[near]) <= 5e-3
+
+
+def test_derived_fields_at_j_use_the_senders_own_fields():
+    """``ctx.j('p_rho2')`` divides the pressure j has in this pass (a ghost image's
+    hydrostatic pressure, ``j_fields``) by rho_j^2, and ``ctx.i`` keeps i's own p: a
+    derived field computed once from i's fields would give the ghost pass the wrong
+    pressure at j."""
+    from jaxsph.pairs import Pairs
+    from jaxsph.terms import Context
+    from jaxsph.state import State
+    rng = np.random.default_rng(5)
+    n = 6
+    x = rng.uniform(0, 1, (n, 2))
+    cfg = cfg_for(2, effects=("pressure",), neighbour_format="dense")
+    st = State(x=jnp.asarray(x), v=jnp.zeros((n, 2)), rho=jnp.asarray(rng.uniform(0.9, 1.1, n)),
+               m=jnp.ones(n), kind=jnp.zeros(n, jnp.int32))
+    idx = jnp.asarray([[j for j in range(n) if j != i] for i in range(n)], jnp.int32)
+    pairs = Pairs.build(st.x, idx, cfg)
+    p = jnp.asarray(rng.uniform(1.0, 2.0, n))
+    p_image = p + 10.0
+    ctx = Context(pairs=pairs, cfg=cfg, params=None, state=st, rho=st.rho, p=p, c=None,
+                  h=0.5, W=None, F=None, j_fields={"p": p_image})
+    rho = np.asarray(st.rho)
+    np.testing.assert_allclose(np.asarray(ctx.j("p_rho2")),
+                               (np.asarray(p_image) / rho ** 2)[np.asarray(idx)], rtol=1e-14)
+    np.testing.assert_allclose(np.broadcast_to(np.asarray(ctx.i("p_rho2")), (n, n - 1)),
+                               (np.asarray(p) / rho ** 2)[:, None] * np.ones((1, n - 1)),
+                               rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(ctx.j("vol")), (1.0 / rho)[np.asarray(idx)],
+                               rtol=1e-14)
