@@ -4,7 +4,10 @@
     python benchmarks/gradients.py --breakdown [--n 10000] [--steps 99]
 
 Case: the 2D Taylor-Green vortex (float32) at N particles (dx = 1/sqrt(N)); loss: the
-final kinetic energy; gradient with respect to all Params.  Peak memory is XLA's
+final kinetic energy; gradient with respect to all Params (reverse mode: 'none', 'step',
+'block', 'nested', the checkpoint schemes), or its derivative with respect to one of them
+(``--forward-param``, mu by default) in forward mode ('forward': one ``jax.jvp``, no
+checkpoints, memory independent of T; k constants cost about k such passes).  Peak memory is XLA's
 compiled temp + argument size (``compiled.memory_analysis()``), available without
 running, so a scheme that would not fit is still reported; times are medians of
 ``--repeat`` rounds after compilation, each round running the forward pass and every
@@ -13,6 +16,7 @@ machine's speed between rounds does not enter it (a scheme whose estimate exceed
 --max-gib is not run).
 """
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -47,7 +51,10 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--n", type=int, default=10000)
     ap.add_argument("--steps", type=int, nargs="+", default=[100, 1000, 4000])
-    ap.add_argument("--schemes", nargs="+", default=["none", "step", "block", "nested"])
+    ap.add_argument("--schemes", nargs="+",
+                    default=["none", "step", "block", "nested", "forward"])
+    ap.add_argument("--forward-param", default="mu",
+                    help="the constant the 'forward' scheme differentiates with respect to")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--max-gib", type=float, default=8.0)
     ap.add_argument("--memory-only", action="store_true",
@@ -85,32 +92,41 @@ def main():
         m_f = _mem(fc)
         grads, mems = {}, {}
         for cp in a.schemes:
-            roll = simulate.make_rollout(cfg, search, T, checkpoint=cp)
+            if cp == "forward":
+                def fwd_mode(p, name=a.forward_param):
+                    def of(v):
+                        return ke_fwd(dataclasses.replace(p, **{name: v}))
+                    v = getattr(p, name)
+                    return jax.jvp(of, (v,), (jnp.ones_like(v),), has_aux=True)
+                with neighbours.quiet():
+                    gc = jax.jit(fwd_mode).lower(prm).compile()
+            else:
+                roll = simulate.make_rollout(cfg, search, T, checkpoint=cp)
 
-            def ke(p, roll=roll):
-                c, f = roll(st, p, nbrs)
-                return 0.5 * jnp.sum(c.state.m * jnp.sum(c.state.v ** 2, 1)), f
+                def ke(p, roll=roll):
+                    c, f = roll(st, p, nbrs)
+                    return 0.5 * jnp.sum(c.state.m * jnp.sum(c.state.v ** 2, 1)), f
 
-            with neighbours.quiet():
-                gc = jax.jit(jax.value_and_grad(ke, has_aux=True)).lower(prm).compile()
+                with neighbours.quiet():
+                    gc = jax.jit(jax.value_and_grad(ke, has_aux=True)).lower(prm).compile()
             mems[cp] = _mem(gc)
             if mems[cp] <= a.max_gib and not a.memory_only:
                 grads[cp] = gc
-        times = {"forward": [], **{cp: [] for cp in grads}}
+        times = {"_run": [], **{cp: [] for cp in grads}}  # "_run": the forward run
         if not a.memory_only:
             with neighbours.quiet():
                 for f in (fc, *grads.values()):  # warm-up
                     jax.block_until_ready(f(prm))
                 for _ in range(a.repeat):
-                    for name, f in (("forward", fc), *grads.items()):
+                    for name, f in (("_run", fc), *grads.items()):
                         t = time.perf_counter()
                         jax.block_until_ready(f(prm))
                         times[name].append(time.perf_counter() - t)
         med = lambda v: sorted(v)[len(v) // 2] if v else float("nan")  # noqa: E731
-        t_f = med(times["forward"])
+        t_f = med(times["_run"])
         for cp in a.schemes:
             t_g = med(times.get(cp, []))
-            ratio = med([g / f for g, f in zip(times.get(cp, []), times["forward"])])
+            ratio = med([g / f for g, f in zip(times.get(cp, []), times["_run"])])
             print(f"| {T} | {cp} | {t_f:.3f} | {t_g:.3f} | {ratio:.2f} | {m_f:.3f} | "
                   f"{mems[cp]:.3f} |", flush=True)
 

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from .forward import MODES, forward_mode
 from .transforms import Transform, identity
 
 __all__ = ["Fit", "StartError", "calibrate", "report", "OPTIMIZERS", "optimizer"]
@@ -103,8 +104,13 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
               opt=None, iterations: int = 200, target: float = 0.0, rtol: float = 0.0,
               patience: int = 5, gtol: float = 0.0, log: Callable | None = None,
               log_every: int = 10, log_seconds: float = 2.0,
-              interrupted: Callable[[], bool] | None = None) -> Fit:
+              interrupted: Callable[[], bool] | None = None,
+              gradient: str = "reverse") -> Fit:
     """Minimise ``loss_fn(theta)[0]`` from ``theta0`` (see the module docstring).
+
+    ``gradient``: 'reverse' (``jax.grad`` through the run, as the model's checkpoint
+    scheme stores it) or 'forward' (one ``jax.jvp`` per fitted scalar, nothing stored:
+    :mod:`inverse.forward`; the faster one for a single constant).
 
     Progress goes to ``log``: iteration 0, every ``log_every``-th, any iteration that
     ends ``log_seconds`` after the last line, and the last one.  ``interrupted()`` is
@@ -112,6 +118,8 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     with the best iterate so far (``jaxsph calibrate`` on SIGINT / SIGTERM)."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, not {iterations}")
+    if gradient not in MODES:
+        raise ValueError(f"gradient={gradient!r}; choose one of {MODES}")
     names = list(theta0)
     tr = {n: (transforms or {}).get(n) or identity() for n in names}
     dtype = jnp.result_type(float)
@@ -133,6 +141,9 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     def objective(z):
         loss, flags = loss_fn(theta_of(z))
         return loss, flags
+
+    if gradient == "forward":  # grad (and L-BFGS's line search) by jvp, see forward.py
+        objective = forward_mode(objective)
 
     t0 = time.perf_counter()
     vg = jax.jit(jax.value_and_grad(objective, has_aux=True))

@@ -66,6 +66,12 @@ def _log(quiet):
     return (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
 
 
+def _mode_words(pb) -> str:
+    if pb.gradient == "forward":
+        return f"forward-mode gradient ({len(pb.names)} jvp per evaluation)"
+    return f"reverse-mode gradient (checkpoint {pb.model.checkpoint!r})"
+
+
 def _calibrate(args) -> int:
     from jaxsph.cli import output_problem, stop_requests
     from . import calibrate, problem
@@ -92,7 +98,8 @@ def _calibrate(args) -> int:
         return _err(why)
     log(f"jaxsph: calibrate {', '.join(pb.names)} on {pb.model.scene.name}: "
         f"{pb.model.n_steps} steps, {pb.model.scene.n_particles} particles, "
-        f"{pb.optimizer} lr {pb.learning_rate}, up to {pb.iterations} iterations")
+        f"{pb.optimizer} lr {pb.learning_rate}, up to {pb.iterations} iterations, "
+        f"{_mode_words(pb)}")
     # SIGINT / SIGTERM end the fit after the iteration in progress, with its history and
     # report (a second signal abandons it at once, as for jaxsph run)
     with stop_requests() as stops:
@@ -100,7 +107,8 @@ def _calibrate(args) -> int:
             fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
                                       opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
                                       iterations=pb.iterations, log=log,
-                                      interrupted=lambda: bool(stops), **pb.stop)
+                                      interrupted=lambda: bool(stops),
+                                      gradient=pb.gradient, **pb.stop)
         except calibrate.StartError as e:  # a start the fit could not move (its bound)
             return _err(f"{args.calibration}: parameters.{e}")
         if stops:

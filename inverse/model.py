@@ -42,6 +42,7 @@ class Model:
     n_frames: int
     steps_per_frame: int
     run: Callable  # (state, params) -> (Trajectory, flags)
+    checkpoint: str = "block"  # the reverse-mode scheme the run was built with
 
     @property
     def n_steps(self) -> int:
@@ -90,6 +91,7 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
     sc2 = dataclasses.replace(sc, cfg=cfg, params=params, t_end=t_end, n_frames=n_frames,
                               steps_per_frame=spf, dt=dt, t_frame=t_end / n_frames)
     return Model(scene=sc2, cfg=cfg, search=search, nbrs=nbrs, n_frames=n_frames,
+                 checkpoint=checkpoint,
                  steps_per_frame=spf, run=run)
 
 

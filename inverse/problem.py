@@ -27,6 +27,7 @@ from jaxsph.state import DOMAINS, PARAM_DOMAINS, Params, domain_error
 from . import losses, observables
 from .calibrate import OPTIMIZERS
 from .model import make_model
+from .forward import MODES, pick
 from .transforms import for_bounds
 
 __all__ = ["CalibrationError", "Problem", "load", "loads", "PARAM_NAMES", "read_csv"]
@@ -36,7 +37,7 @@ PARAM_NAMES = tuple(f.name for f in dataclasses.fields(Params)
                     if f.name not in ("gravity", "dt"))
 SECTIONS = ("case", "parameters", "reference", "observable", "loss", "optimizer", "output")
 #: the keys each section reads ([parameters] holds parameter names, checked on their own)
-KEYS = {"case": ("file", "set", "t_end", "n_frames", "checkpoint"),
+KEYS = {"case": ("file", "set", "t_end", "n_frames", "checkpoint", "gradient"),
         "reference": ("csv", "columns", "scale", "twin", "riemann"),
         "observable": ("type", "field", "points", "times", "point", "floor", "band",
                        "softness", "tau", "penalty", "origin"),
@@ -87,6 +88,7 @@ class Problem:
     stop: dict
     history: str | None
     observable: str
+    gradient: str = "reverse"  # how calibrate differentiates the loss (inverse.forward)
 
 
 def read_csv(path, columns=None, file=None, key="reference.csv"):
@@ -231,6 +233,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     if checkpoint not in CHECKPOINTS:
         raise CalibrationError(f"unknown scheme {checkpoint!r}{suggest(checkpoint, CHECKPOINTS)}",
                                file=file, key="case.checkpoint")
+    gradient = _gradient_mode(raw, g, file)
     model = make_model(sc, t_end=t_end, n_frames=n_frames, checkpoint=checkpoint)
     st0, prm0, cfg = model.scene.state, model.scene.params, model.cfg
 
@@ -454,11 +457,30 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     stop = dict(rtol=g("optimizer", "rtol", float, 0.0), patience=g("optimizer", "patience", int, 5),
                 target=g("optimizer", "target", float, 0.0), gtol=g("optimizer", "gtol", float, 0.0))
     return Problem(path=file, model=model, names=tuple(theta0), theta0=theta0, bounds=bounds,
+                   gradient=gradient,
                    transforms=tr, loss_fn=loss_fn, predict=predict, reference=np.asarray(ref),
                    truth=truth, optimizer=opt,
                    learning_rate=g("optimizer", "learning_rate", float, 0.05, positive=True),
                    iterations=iterations,
                    stop=stop, history=g("output", "history", str, None), observable=kind)
+
+
+def _gradient_mode(raw, g, file) -> str:
+    """[case] gradient: 'reverse' or 'forward' (:mod:`inverse.forward`); by default
+    forward mode for a single fitted scalar (faster, and its memory does not grow with
+    the run), reverse mode for more, or wherever the file names a checkpoint scheme."""
+    mode = g("case", "gradient", str, None)
+    if mode is not None and mode not in MODES:
+        raise CalibrationError(f"unknown mode {mode!r}{suggest(mode, MODES)}", file=file,
+                               key="case.gradient")
+    named = "checkpoint" in raw.get("case", {})
+    if mode == "forward" and named:
+        raise CalibrationError("a checkpoint scheme is how reverse mode stores the run; "
+                               "forward mode (gradient = 'forward') stores nothing: leave "
+                               "one of the two out", file=file, key="case.checkpoint")
+    if mode is None:
+        mode = "reverse" if named else pick(len(raw.get("parameters") or {}))
+    return mode
 
 
 def _perturbation(spec, coords, fluid, cfg, st0, file, key):

@@ -22,7 +22,8 @@ TINY_SOD = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "bloc
 def _fit(pb):
     return calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
                                opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
-                               iterations=pb.iterations, log=lambda m: None, **pb.stop)
+                               iterations=pb.iterations, log=lambda m: None,
+                               gradient=pb.gradient, **pb.stop)
 
 
 def test_twin_recovers_alpha_beta_small_tube():

@@ -1,0 +1,76 @@
+r"""Forward-mode gradients of a loss of a few constants.
+
+Reverse mode gives the whole gradient of a scalar loss in one backward pass, but it must
+revisit every step of the run backwards: it stores or recomputes the steps (the
+``checkpoint`` schemes of :func:`jaxsph.simulate.make_chunk`). Forward mode pushes one
+tangent through the run alongside the run itself, with nothing stored:
+
+    dL/dtheta_k = jvp(L, theta, e_k),     k = 1 .. n,
+
+so the gradient of n constants costs about n tangent passes, at the memory of the forward
+run whatever the run's length (Griewank & Walther 2008, ch. 3; diffrax's ``ForwardMode``
+adjoint makes the same trade). On the 2-core CPU (``benchmarks/gradients.py``, N = 2,500,
+float32) one constant took 2.6x to 2.7x the forward run at 0.021 GiB for any T,
+against 3.4x to 3.8x (``step``, memory linear in T) and 4.4x to 4.5x (``nested``,
+sqrt(T)) in reverse mode. For two or more constants reverse mode is the faster one.
+
+:func:`forward_mode` wraps a loss so that ``jax.grad`` (and so every optax optimiser, the
+L-BFGS line search included) gets its gradient this way.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+__all__ = ["value_and_jacfwd", "forward_mode", "MODES", "pick"]
+
+#: how a fit differentiates its loss: 'reverse' (jax.grad through the checkpointed run)
+#: or 'forward' (one jvp per fitted constant, :func:`forward_mode`)
+MODES = ("reverse", "forward")
+
+
+def value_and_jacfwd(f: Callable, z):
+    """((loss, aux), dloss/dz) of ``f(z) -> (loss, aux)`` by forward mode: one ``jax.jvp``
+    per scalar in the pytree ``z`` (vmapped over the basis when there are several; the
+    run itself is computed once)."""
+    flat, unravel = ravel_pytree(z)
+
+    def along(t):
+        return jax.jvp(lambda q: f(unravel(q)), (flat,), (t,), has_aux=True)
+
+    if flat.size == 1:
+        loss, dloss, aux = along(jnp.ones_like(flat))
+        return (loss, aux), unravel(dloss[None])
+    loss, dloss, aux = jax.vmap(along, out_axes=(None, 0, None))(
+        jnp.eye(flat.size, dtype=flat.dtype))
+    return (loss, aux), unravel(dloss)
+
+
+def forward_mode(f: Callable) -> Callable:
+    """``f(z) -> (loss, aux)`` whose reverse-mode derivative is computed in forward mode
+    (:func:`value_and_jacfwd`): ``jax.grad``/``jax.value_and_grad`` of the result give the
+    same gradient as of ``f``, without storing or recomputing the run's steps.  The
+    result can be differentiated once, in reverse mode (no ``jax.jvp`` of it)."""
+
+    @jax.custom_vjp
+    def g(z):
+        return f(z)
+
+    def fwd(z):
+        out, grad = value_and_jacfwd(f, z)
+        return out, grad
+
+    def bwd(grad, ct):
+        return (jax.tree.map(lambda d: ct[0] * d, grad),)
+
+    g.defvjp(fwd, bwd)
+    return g
+
+
+def pick(n_constants: int) -> str:
+    """The faster mode for a fit of ``n_constants`` scalars (measured, module docstring):
+    forward for one, reverse for more."""
+    return "forward" if n_constants == 1 else "reverse"

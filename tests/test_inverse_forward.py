@@ -1,0 +1,129 @@
+"""Forward-mode gradients (inverse.forward): the same gradient as reverse mode, a fit
+that takes the same path, a memory that does not grow with the run, and the calibration
+file's choice of mode."""
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from inverse import calibrate, forward, problem
+from inverse.model import make_model
+from jaxsph.scene import load
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SOD = os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml")
+TWIN = os.path.join(ROOT, "cases", "calibrate_sod_twin.toml")
+TINY_SOD = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "block.3.dx=0.05"]
+
+
+def _tube_loss(t_end=0.01, checkpoint="block"):
+    """(loss(theta) -> (loss, flags), theta0): the tiny tube's final density profile
+    against a fixed profile, as a function of alpha, beta and c0-free gamma (float64)."""
+    sc = load(SOD, TINY_SOD)
+    m = make_model(sc, t_end=t_end, n_frames=1, checkpoint=checkpoint)
+    st = m.scene.state
+    target = jnp.linspace(0.2, 1.0, st.n)
+
+    def loss(theta):
+        prm = dataclasses.replace(m.scene.params, **theta)
+        traj, flags = m.run(m.scene.initial_state(prm), prm)
+        rho = traj.states.rho[-1]
+        return jnp.mean((rho - target) ** 2), flags
+
+    return loss, m
+
+
+@pytest.mark.parametrize("names", [("alpha",), ("alpha", "beta", "gamma")])
+def test_forward_mode_gradient_equals_reverse_mode(names):
+    """d loss / d theta over ~30 steps with neighbour updates: forward mode (one jvp per
+    constant) and reverse mode (``jax.grad``, block checkpoints) agree to 1e-10."""
+    loss, m = _tube_loss()
+    assert m.n_steps >= 20
+    theta = {n: jnp.asarray(v) for n, v in zip(names, (0.8, 1.7, 1.45))}
+    (val_f, fl_f), g_f = jax.jit(lambda t: forward.value_and_jacfwd(loss, t))(theta)
+    (val_r, fl_r), g_r = jax.jit(jax.value_and_grad(loss, has_aux=True))(theta)
+    assert int(fl_f) == int(fl_r) == 0
+    assert float(val_f) == pytest.approx(float(val_r), rel=1e-14)
+    for n in names:
+        assert float(g_r[n]) != 0.0
+        assert float(g_f[n]) == pytest.approx(float(g_r[n]), rel=1e-10), n
+    # and jax.grad of the wrapped loss is that forward-mode gradient
+    g_w = jax.jit(jax.grad(lambda t: forward.forward_mode(loss)(t)[0]))(theta)
+    for n in names:
+        assert float(g_w[n]) == pytest.approx(float(g_f[n]), rel=1e-14), n
+
+
+def test_forward_mode_memory_does_not_grow_with_the_run():
+    """XLA's compiled temp memory from T to 4T steps: reverse mode with per-step
+    checkpoints stores every added step's carry; forward mode grows by less than 5% of
+    that (it stores no step)."""
+    def temp(t_end, mode):
+        loss, m = _tube_loss(t_end, checkpoint="step")
+        theta = {"alpha": jnp.asarray(0.8)}
+        f = (lambda t: forward.value_and_jacfwd(loss, t)) if mode == "forward" else \
+            jax.value_and_grad(loss, has_aux=True)
+        return m.n_steps, jax.jit(f).lower(theta).compile().memory_analysis().temp_size_in_bytes
+
+    (n1, f1), (n4, f4) = temp(0.02, "forward"), temp(0.08, "forward")
+    (_, r1), (_, r4) = temp(0.02, "reverse"), temp(0.08, "reverse")
+    assert n4 >= 3.5 * n1
+    # reverse mode stores each added step's carry; forward mode adds (next to) nothing
+    assert r4 - r1 > 0.2 * r1, (r1, r4)
+    assert f4 - f1 <= 0.05 * (r4 - r1), (f1, f4, r1, r4)
+
+
+def test_a_fit_in_forward_mode_takes_the_reverse_mode_path():
+    """The small twin (alpha, beta) by L-BFGS, whose line search differentiates through
+    the wrapped loss too: 4 iterations give the same iterates in both modes."""
+    pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.01,
+                             "optimizer.iterations": 4})
+    fits = {mode: calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
+                                      opt=calibrate.optimizer("lbfgs", 1.0), iterations=4,
+                                      log=lambda m: None, gradient=mode)
+            for mode in ("reverse", "forward")}
+    hr, hf = fits["reverse"].history, fits["forward"].history
+    assert len(hr) == len(hf) >= 3
+    assert hr[-1]["loss"] < 0.5 * hr[0]["loss"]
+    for a, b in zip(hr, hf):
+        for k in ("loss", "alpha", "beta", "grad_norm"):
+            assert b[k] == pytest.approx(a[k], rel=1e-8, abs=1e-300), (a["iteration"], k)
+    with pytest.raises(ValueError, match="gradient='backward'"):
+        calibrate.calibrate(pb.loss_fn, pb.theta0, gradient="backward")
+
+
+def _write(tmp_path, case_extra="", params='alpha = { initial = 1.0, lower = 0.05 }'):
+    f = tmp_path / "c.toml"
+    f.write_text(f'[case]\nfile = "{SOD}"\nset = {TINY_SOD!r}\nt_end = 0.005\n{case_extra}'
+                 f'[parameters]\n{params}\n[reference]\ntwin = {{ alpha = 0.6 }}\n'
+                 '[observable]\nfield = "rho"\npoints = { lo = -0.3, hi = 0.3, n = 5 }\n')
+    return f
+
+
+@pytest.mark.parametrize("case_extra,params,mode", [
+    ("", "alpha = { initial = 1.0, lower = 0.05 }", "forward"),  # one constant
+    ("", "alpha = 1.0\nbeta = 2.0", "reverse"),  # two
+    ('checkpoint = "nested"\n', "alpha = 1.0", "reverse"),  # a scheme named: reverse mode
+    ('gradient = "forward"\n', "alpha = 1.0\nbeta = 2.0", "forward"),  # asked for
+    ('gradient = "reverse"\n', "alpha = 1.0", "reverse"),
+])
+def test_the_file_picks_the_mode(tmp_path, case_extra, params, mode):
+    assert problem.load(_write(tmp_path, case_extra, params)).gradient == mode
+
+
+@pytest.mark.parametrize("case_extra,match", [
+    ('gradient = "forwards"\n', r"case.gradient: unknown mode 'forwards' \(did you mean "
+                                r"'forward'\?\)"),
+    ('gradient = "forward"\ncheckpoint = "step"\n', r"case.checkpoint: a checkpoint scheme "
+                                                    r"is how reverse mode stores the run"),
+])
+def test_a_mode_that_cannot_apply_is_refused(tmp_path, case_extra, match):
+    with pytest.raises(problem.CalibrationError, match=match):
+        problem.load(_write(tmp_path, case_extra))
+
+
+def test_pick_is_forward_for_one_constant_only():
+    assert [forward.pick(n) for n in (1, 2, 5)] == ["forward", "reverse", "reverse"]
+    np.testing.assert_equal(forward.MODES, ("reverse", "forward"))
