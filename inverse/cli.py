@@ -151,7 +151,8 @@ def _write_history(path, fit, pb):
     fitted values as ``fitted_NAME``, the twin's as ``truth_NAME``) and ``history/KEY``
     datasets (one entry per iteration)."""
     d = fit.as_dict()
-    d.update(calibration=pb.path, truth=pb.truth, parameters=list(pb.names))
+    d.update(calibration=pb.path, truth=pb.truth, parameters=list(pb.names),
+             gradient=pb.gradient)
     if path.lower().endswith((".h5", ".hdf5")):
         import h5py
         import numpy as np
@@ -164,7 +165,7 @@ def _write_history(path, fit, pb):
                 f.attrs[f"truth_{k}"] = v
             f.attrs["parameters"] = list(pb.names)
             for k in ("loss", "reason", "iterations", "best_iteration", "initial_loss",
-                      "compile_s", "run_s", "calibration"):
+                      "compile_s", "run_s", "calibration", "gradient"):
                 f.attrs[k] = d[k]
         return
     with open(path, "w") as f:

@@ -324,10 +324,12 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
         assert h.attrs["fitted_alpha"] == hist["theta"]["alpha"]
         assert list(h.attrs["parameters"]) == hist["parameters"] == ["alpha"]
         assert h.attrs["compile_s"] > 0 and h.attrs["run_s"] > 0
+        assert h.attrs["gradient"] == hist["gradient"] == "forward"  # one constant
         np.testing.assert_array_equal(h["history/loss"][:], [e["loss"] for e in hist["history"]])
     pb = problem.load(f, {"case.t_end": 0.001})
     assert pb.model.n_steps * float(pb.model.scene.params.dt) == pytest.approx(0.001)
     assert f"{pb.model.n_steps} steps" in r.stderr.splitlines()[0]
+    assert r.stderr.splitlines()[0].endswith("forward-mode gradient (1 jvp per evaluation)")
 
 
 def test_a_json_history_is_strict_json_after_a_non_finite_loss(tmp_path):
@@ -339,7 +341,8 @@ def test_a_json_history_is_strict_json_after_a_non_finite_loss(tmp_path):
     fit = calibrate.calibrate(loss, {"a": 1.0}, iterations=3, log=lambda m: None)
     assert fit.reason == "flags" and math.isnan(fit.initial_loss)
     path = tmp_path / "h.json"
-    _write_history(str(path), fit, SimpleNamespace(path="c.toml", truth=None, names=("a",)))
+    _write_history(str(path), fit, SimpleNamespace(path="c.toml", truth=None, names=("a",),
+                                                    gradient="reverse"))
     d = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
     assert d["initial_loss"] is None and d["loss"] is None and d["reason"] == "flags"
 
