@@ -72,12 +72,13 @@ class Fit:
     compile_s: float = 0.0
     run_s: float = 0.0
     best_iteration: int = 0  # the iteration theta and loss come from
+    gradient: str = "reverse"  # how the loss was differentiated (inverse.forward)
 
     def as_dict(self) -> dict:
         return dict(theta=self.theta, loss=self.loss, iterations=self.iterations,
                     best_iteration=self.best_iteration, reason=self.reason,
                     initial_loss=self.initial_loss, compile_s=self.compile_s,
-                    run_s=self.run_s, history=self.history)
+                    run_s=self.run_s, history=self.history, gradient=self.gradient)
 
 
 def _progress(log, every: int, seconds: float, budget: int):
@@ -105,12 +106,14 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
               patience: int = 5, gtol: float = 0.0, log: Callable | None = None,
               log_every: int = 10, log_seconds: float = 2.0,
               interrupted: Callable[[], bool] | None = None,
-              gradient: str = "reverse") -> Fit:
+              gradient: str | None = None) -> Fit:
     """Minimise ``loss_fn(theta)[0]`` from ``theta0`` (see the module docstring).
 
     ``gradient``: 'reverse' (``jax.grad`` through the run, as the model's checkpoint
     scheme stores it) or 'forward' (one ``jax.jvp`` per fitted scalar, nothing stored:
-    :mod:`inverse.forward`; the faster one for a single constant).
+    :mod:`inverse.forward`; the faster one for a single constant).  None (default): the
+    mode ``loss_fn.gradient`` names (a calibration file's ``Problem.loss_fn`` carries
+    its ``[case] gradient``), else 'reverse'.  ``Fit.gradient`` records the one used.
 
     Progress goes to ``log``: iteration 0, every ``log_every``-th, any iteration that
     ends ``log_seconds`` after the last line, and the last one.  ``interrupted()`` is
@@ -118,6 +121,8 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     with the best iterate so far (``jaxsph calibrate`` on SIGINT / SIGTERM)."""
     if iterations < 0:
         raise ValueError(f"iterations must be >= 0, not {iterations}")
+    if gradient is None:
+        gradient = getattr(loss_fn, "gradient", "reverse")
     if gradient not in MODES:
         raise ValueError(f"gradient={gradient!r}; choose one of {MODES}")
     names = list(theta0)
@@ -214,7 +219,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     k = history[-1]["iteration"] if history else 0
     return Fit(theta=theta, loss=loss, iterations=k, reason=reason, initial_loss=init_loss,
                history=history, compile_s=compile_s, run_s=time.perf_counter() - t1,
-               best_iteration=k_best)
+               best_iteration=k_best, gradient=gradient)
 
 
 def _flag_names(flags: int) -> str:

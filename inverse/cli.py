@@ -68,7 +68,7 @@ def _log(quiet):
 
 def _mode_words(pb) -> str:
     if pb.gradient == "forward":
-        return f"forward-mode gradient ({len(pb.names)} jvp per evaluation)"
+        return "forward-mode gradient (one jvp per fitted constant)"
     return f"reverse-mode gradient (checkpoint {pb.model.checkpoint!r})"
 
 
@@ -151,8 +151,7 @@ def _write_history(path, fit, pb):
     fitted values as ``fitted_NAME``, the twin's as ``truth_NAME``) and ``history/KEY``
     datasets (one entry per iteration)."""
     d = fit.as_dict()
-    d.update(calibration=pb.path, truth=pb.truth, parameters=list(pb.names),
-             gradient=pb.gradient)
+    d.update(calibration=pb.path, truth=pb.truth, parameters=list(pb.names))
     if path.lower().endswith((".h5", ".hdf5")):
         import h5py
         import numpy as np

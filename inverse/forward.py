@@ -12,7 +12,8 @@ run whatever the run's length (Griewank & Walther 2008, ch. 3; diffrax's ``Forwa
 adjoint makes the same trade). On the 2-core CPU (``benchmarks/gradients.py``, N = 2,500,
 float32) one constant took 2.6x to 2.7x the forward run at 0.021 GiB for any T,
 against 3.4x to 3.8x (``step``, memory linear in T) and 4.4x to 4.5x (``nested``,
-sqrt(T)) in reverse mode. For two or more constants reverse mode is the faster one.
+sqrt(T)) in reverse mode (N = 10,000: 2.5x to 3.0x at 0.083 GiB, against 3.9x to 4.6x
+and 4.2x to 5.8x). For two or more constants reverse mode is the faster one.
 
 :func:`forward_mode` wraps a loss so that ``jax.grad`` (and so every optax optimiser, the
 L-BFGS line search included) gets its gradient this way.
@@ -43,16 +44,20 @@ def value_and_jacfwd(f: Callable, z):
 
     if flat.size == 1:
         loss, dloss, aux = along(jnp.ones_like(flat))
-        return (loss, aux), unravel(dloss[None])
-    loss, dloss, aux = jax.vmap(along, out_axes=(None, 0, None))(
-        jnp.eye(flat.size, dtype=flat.dtype))
-    return (loss, aux), unravel(dloss)
+        dloss = dloss[None]
+    else:
+        loss, dloss, aux = jax.vmap(along, out_axes=(None, 0, None))(
+            jnp.eye(flat.size, dtype=flat.dtype))
+    # in z's dtype, as jax.grad gives it (a float32 loss of float64 constants: float32
+    # tangents, which a compiled optimiser update for float64 gradients refuses)
+    return (loss, aux), unravel(dloss.astype(flat.dtype))
 
 
 def forward_mode(f: Callable) -> Callable:
     """``f(z) -> (loss, aux)`` whose reverse-mode derivative is computed in forward mode
-    (:func:`value_and_jacfwd`): ``jax.grad``/``jax.value_and_grad`` of the result give the
-    same gradient as of ``f``, without storing or recomputing the run's steps.  The
+    (:func:`value_and_jacfwd`): ``jax.grad``/``jax.value_and_grad`` of the loss give the
+    same gradient as of ``f``, without storing or recomputing the run's steps.  ``aux``
+    (calibrate's guard flags) is not differentiated: its cotangent is dropped.  The
     result can be differentiated once, in reverse mode (no ``jax.jvp`` of it)."""
 
     @jax.custom_vjp
@@ -64,7 +69,7 @@ def forward_mode(f: Callable) -> Callable:
         return out, grad
 
     def bwd(grad, ct):
-        return (jax.tree.map(lambda d: ct[0] * d, grad),)
+        return (jax.tree.map(lambda d: (ct[0] * d).astype(d.dtype), grad),)
 
     g.defvjp(fwd, bwd)
     return g

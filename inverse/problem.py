@@ -450,6 +450,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         pred, flags = predict(theta)
         return misfit(pred, ref), flags
 
+    loss_fn.gradient = gradient  # the mode calibrate() takes when not told (inverse.forward)
+
     opt = g("optimizer", "name", str, "adam")
     if opt not in OPTIMIZERS:
         raise CalibrationError(f"unknown optimizer {opt!r}{suggest(opt, OPTIMIZERS)}",
@@ -477,7 +479,8 @@ def _gradient_mode(raw, g, file) -> str:
     if mode == "forward" and named:
         raise CalibrationError("a checkpoint scheme is how reverse mode stores the run; "
                                "forward mode (gradient = 'forward') stores nothing: leave "
-                               "one of the two out", file=file, key="case.checkpoint")
+                               "one of the two out of the file (or override "
+                               "case.gradient = 'reverse')", file=file, key="case.checkpoint")
     if mode is None:
         mode = "reverse" if named else pick(len(raw.get("parameters") or {}))
     return mode

@@ -22,8 +22,7 @@ TINY_SOD = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "bloc
 def _fit(pb):
     return calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
                                opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
-                               iterations=pb.iterations, log=lambda m: None,
-                               gradient=pb.gradient, **pb.stop)
+                               iterations=pb.iterations, log=lambda m: None, **pb.stop)
 
 
 def test_twin_recovers_alpha_beta_small_tube():
@@ -329,7 +328,7 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
     pb = problem.load(f, {"case.t_end": 0.001})
     assert pb.model.n_steps * float(pb.model.scene.params.dt) == pytest.approx(0.001)
     assert f"{pb.model.n_steps} steps" in r.stderr.splitlines()[0]
-    assert r.stderr.splitlines()[0].endswith("forward-mode gradient (1 jvp per evaluation)")
+    assert r.stderr.splitlines()[0].endswith("forward-mode gradient (one jvp per fitted constant)")
 
 
 def test_a_json_history_is_strict_json_after_a_non_finite_loss(tmp_path):
@@ -341,8 +340,7 @@ def test_a_json_history_is_strict_json_after_a_non_finite_loss(tmp_path):
     fit = calibrate.calibrate(loss, {"a": 1.0}, iterations=3, log=lambda m: None)
     assert fit.reason == "flags" and math.isnan(fit.initial_loss)
     path = tmp_path / "h.json"
-    _write_history(str(path), fit, SimpleNamespace(path="c.toml", truth=None, names=("a",),
-                                                    gradient="reverse"))
+    _write_history(str(path), fit, SimpleNamespace(path="c.toml", truth=None, names=("a",)))
     d = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c}"))
     assert d["initial_loss"] is None and d["loss"] is None and d["reason"] == "flags"
 

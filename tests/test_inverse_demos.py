@@ -12,8 +12,7 @@ def _fit(name, overrides=None):
     pb = problem.load(os.path.join(ROOT, "cases", name), overrides)
     fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
                               opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
-                              iterations=pb.iterations, log=lambda m: None,
-                              gradient=pb.gradient, **pb.stop)
+                              iterations=pb.iterations, log=lambda m: None, **pb.stop)
     return pb, fit
 
 

@@ -75,23 +75,64 @@ def test_forward_mode_memory_does_not_grow_with_the_run():
     assert f4 - f1 <= 0.05 * (r4 - r1), (f1, f4, r1, r4)
 
 
-def test_a_fit_in_forward_mode_takes_the_reverse_mode_path():
-    """The small twin (alpha, beta) by L-BFGS, whose line search differentiates through
-    the wrapped loss too: 4 iterations give the same iterates in both modes."""
-    pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.01,
-                             "optimizer.iterations": 4})
-    fits = {mode: calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
+@pytest.mark.parametrize("names", [("alpha",), ("alpha", "beta")])
+def test_a_fit_in_forward_mode_takes_the_reverse_mode_path(names):
+    """The small twin by L-BFGS, whose line search differentiates through the wrapped
+    loss too: iterations 0 to 4 give the same iterates in both modes, for one constant
+    (one jvp) and two (vmapped)."""
+    pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.01})
+    theta0 = {n: pb.theta0[n] for n in names}
+    fixed = {n: v for n, v in pb.truth.items() if n not in names}
+    loss = lambda th: pb.loss_fn({**fixed, **th})  # noqa: E731  (the others at the truth)
+    fits = {mode: calibrate.calibrate(loss, theta0,
+                                      transforms={n: pb.transforms[n] for n in names},
                                       opt=calibrate.optimizer("lbfgs", 1.0), iterations=4,
                                       log=lambda m: None, gradient=mode)
             for mode in ("reverse", "forward")}
     hr, hf = fits["reverse"].history, fits["forward"].history
-    assert len(hr) == len(hf) >= 3
+    assert [h["iteration"] for h in hr] == [h["iteration"] for h in hf] == [0, 1, 2, 3, 4]
     assert hr[-1]["loss"] < 0.5 * hr[0]["loss"]
+    assert (fits["reverse"].gradient, fits["forward"].gradient) == ("reverse", "forward")
     for a, b in zip(hr, hf):
-        for k in ("loss", "alpha", "beta", "grad_norm"):
+        for k in ("loss", "grad_norm", *names):
             assert b[k] == pytest.approx(a[k], rel=1e-8, abs=1e-300), (a["iteration"], k)
     with pytest.raises(ValueError, match="gradient='backward'"):
         calibrate.calibrate(pb.loss_fn, pb.theta0, gradient="backward")
+
+
+def test_calibrate_takes_the_files_mode_when_not_told(tmp_path):
+    """A Problem's loss carries its file's mode: calibrate() called as before (no
+    gradient=) fits a one-constant file in forward mode and a two-constant one in
+    reverse mode, and says so in Fit.gradient (the history's 'gradient')."""
+    for params, mode in (("alpha = 1.0", "forward"), ("alpha = 1.0\nbeta = 2.0", "reverse")):
+        pb = problem.load(_write(tmp_path, "", params))
+        fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
+                                  iterations=0, log=lambda m: None)
+        assert pb.gradient == fit.gradient == fit.as_dict()["gradient"] == mode
+
+
+def test_a_float32_loss_of_float64_constants_fits_in_forward_mode():
+    """With x64 on, the fitted constants are float64 while a float32 scene's loss is
+    float32: the forward-mode gradient comes back float64, as jax.grad's does (float32
+    tangents made the compiled optimiser update refuse them), and equals it."""
+    sc = load(os.path.join(ROOT, "cases", "taylor_green_2d.toml"), ["block.0.dx=0.1"])
+    assert sc.cfg.dtype == "float32"
+    m = make_model(sc, t_end=0.01, n_frames=1)
+
+    def loss(theta):
+        prm = dataclasses.replace(m.scene.params, mu=theta["mu"].astype(jnp.float32))
+        traj, flags = m.run(m.scene.state, prm)
+        return jnp.sum(traj.states.v[-1] ** 2), flags
+
+    theta = {"mu": jnp.asarray(0.02, jnp.float64)}
+    (_, _), g_f = jax.jit(lambda t: forward.value_and_jacfwd(loss, t))(theta)
+    g_r = jax.jit(jax.grad(lambda t: loss(t)[0]))(theta)
+    g_w = jax.jit(jax.grad(lambda t: forward.forward_mode(loss)(t)[0]))(theta)
+    assert g_r["mu"].dtype == g_f["mu"].dtype == g_w["mu"].dtype == jnp.float64
+    assert float(g_f["mu"]) == pytest.approx(float(g_r["mu"]), rel=1e-4)
+    fit = calibrate.calibrate(loss, {"mu": 0.02}, opt=calibrate.optimizer("adam", 1e-3),
+                              iterations=2, log=lambda m: None, gradient="forward")
+    assert fit.reason == "budget" and len(fit.history) == 3
 
 
 def _write(tmp_path, case_extra="", params='alpha = { initial = 1.0, lower = 0.05 }'):
