@@ -36,12 +36,13 @@ def _tube_loss(t_end=0.01, checkpoint="block"):
     return loss, m
 
 
-@pytest.mark.parametrize("names", [("alpha",), ("alpha", "beta", "gamma")])
-def test_forward_mode_gradient_equals_reverse_mode(names):
-    """d loss / d theta over ~30 steps with neighbour updates: forward mode (one jvp per
-    constant) and reverse mode (``jax.grad``, block checkpoints) agree to 1e-10."""
+def test_forward_mode_gradient_equals_reverse_mode():
+    """d loss / d (alpha, beta, gamma) over ~30 steps with neighbour updates: forward mode
+    (one jvp per constant, vmapped) and reverse mode (``jax.grad``, block checkpoints)
+    agree to 1e-10.  (One constant, a single jvp: the L-BFGS test below.)"""
     loss, m = _tube_loss()
     assert m.n_steps >= 20
+    names = ("alpha", "beta", "gamma")
     theta = {n: jnp.asarray(v) for n, v in zip(names, (0.8, 1.7, 1.45))}
     (val_f, fl_f), g_f = jax.jit(lambda t: forward.value_and_jacfwd(loss, t))(theta)
     (val_r, fl_r), g_r = jax.jit(jax.value_and_grad(loss, has_aux=True))(theta)
@@ -75,11 +76,11 @@ def test_forward_mode_memory_does_not_grow_with_the_run():
     assert f4 - f1 <= 0.05 * (r4 - r1), (f1, f4, r1, r4)
 
 
-@pytest.mark.parametrize("names", [("alpha",), ("alpha", "beta")])
-def test_a_fit_in_forward_mode_takes_the_reverse_mode_path(names):
-    """The small twin by L-BFGS, whose line search differentiates through the wrapped
-    loss too: iterations 0 to 4 give the same iterates in both modes, for one constant
-    (one jvp) and two (vmapped)."""
+def test_a_fit_in_forward_mode_takes_the_reverse_mode_path():
+    """The small twin's alpha (beta at its truth) by L-BFGS, whose line search
+    differentiates through the wrapped loss too: iterations 0 to 4 give the same
+    iterates, losses and gradient norms in both modes (one constant: a single jvp)."""
+    names = ("alpha",)
     pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.01})
     theta0 = {n: pb.theta0[n] for n in names}
     fixed = {n: v for n, v in pb.truth.items() if n not in names}
@@ -100,15 +101,19 @@ def test_a_fit_in_forward_mode_takes_the_reverse_mode_path(names):
         calibrate.calibrate(pb.loss_fn, pb.theta0, gradient="backward")
 
 
-def test_calibrate_takes_the_files_mode_when_not_told(tmp_path):
-    """A Problem's loss carries its file's mode: calibrate() called as before (no
-    gradient=) fits a one-constant file in forward mode and a two-constant one in
-    reverse mode, and says so in Fit.gradient (the history's 'gradient')."""
-    for params, mode in (("alpha = 1.0", "forward"), ("alpha = 1.0\nbeta = 2.0", "reverse")):
-        pb = problem.load(_write(tmp_path, "", params))
-        fit = calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
-                                  iterations=0, log=lambda m: None)
-        assert pb.gradient == fit.gradient == fit.as_dict()["gradient"] == mode
+def test_calibrate_takes_the_mode_the_loss_carries():
+    """calibrate() called as before (no gradient=) uses the mode a loss names, as a
+    calibration file's Problem.loss_fn does (test_the_file_picks_the_mode), and reverse
+    mode for a plain loss; Fit.gradient (the history's 'gradient') says which."""
+    def loss(th):
+        return (th["a"] - 2.0) ** 2, jnp.uint8(0)
+
+    assert calibrate.calibrate(loss, {"a": 1.0}, iterations=0, log=lambda m: None).gradient \
+        == "reverse"
+    loss.gradient = "forward"
+    fit = calibrate.calibrate(loss, {"a": 1.0}, iterations=1, log=lambda m: None)
+    assert fit.gradient == fit.as_dict()["gradient"] == "forward"
+    assert fit.history[0]["grad_norm"] == pytest.approx(2.0)  # |dL/da| at a = 1
 
 
 def test_a_float32_loss_of_float64_constants_fits_in_forward_mode():
@@ -151,7 +156,8 @@ def _write(tmp_path, case_extra="", params='alpha = { initial = 1.0, lower = 0.0
     ('gradient = "reverse"\n', "alpha = 1.0", "reverse"),
 ])
 def test_the_file_picks_the_mode(tmp_path, case_extra, params, mode):
-    assert problem.load(_write(tmp_path, case_extra, params)).gradient == mode
+    pb = problem.load(_write(tmp_path, case_extra, params))
+    assert pb.gradient == pb.loss_fn.gradient == mode
 
 
 @pytest.mark.parametrize("case_extra,match", [
