@@ -7,8 +7,8 @@ Case: the 2D Taylor-Green vortex (float32) at N particles (dx = 1/sqrt(N)); loss
 final kinetic energy; gradient with respect to all Params (reverse mode: 'none', 'step',
 'block', 'nested', the checkpoint schemes), or its derivative with respect to one of them
 (``--forward-param``, mu by default) in forward mode ('forward': one ``jax.jvp``, no
-checkpoints, memory independent of T; k constants cost about k such passes).  Peak memory is XLA's
-compiled temp + argument size (``compiled.memory_analysis()``), available without
+checkpoints, memory independent of T; k constants cost about k such passes).  Peak
+memory is XLA's compiled temp + argument size (``compiled.memory_analysis()``), available without
 running, so a scheme that would not fit is still reported; times are medians of
 ``--repeat`` rounds after compilation, each round running the forward pass and every
 scheme back to back; grad/fwd is the median of the rounds' own ratios, so a drift of the

@@ -64,9 +64,8 @@ def forward_mode(f: Callable) -> Callable:
     def g(z):
         return f(z)
 
-    def fwd(z):
-        out, grad = value_and_jacfwd(f, z)
-        return out, grad
+    def fwd(z):  # (output, residual): the residual is the gradient itself
+        return value_and_jacfwd(f, z)
 
     def bwd(grad, ct):
         return (jax.tree.map(lambda d: (ct[0] * d).astype(d.dtype), grad),)

@@ -26,8 +26,8 @@ from jaxsph.state import DOMAINS, PARAM_DOMAINS, Params, domain_error
 
 from . import losses, observables
 from .calibrate import OPTIMIZERS
-from .model import make_model
 from .forward import MODES, pick
+from .model import make_model
 from .transforms import for_bounds
 
 __all__ = ["CalibrationError", "Problem", "load", "loads", "PARAM_NAMES", "read_csv"]

@@ -21,7 +21,7 @@ TINY_SOD = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "bloc
 
 def _tube_loss(t_end=0.01, checkpoint="block"):
     """(loss(theta) -> (loss, flags), theta0): the tiny tube's final density profile
-    against a fixed profile, as a function of alpha, beta and c0-free gamma (float64)."""
+    against a fixed profile, as a function of alpha, beta and gamma (float64)."""
     sc = load(SOD, TINY_SOD)
     m = make_model(sc, t_end=t_end, n_frames=1, checkpoint=checkpoint)
     st = m.scene.state
