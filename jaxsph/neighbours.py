@@ -77,13 +77,17 @@ class NeighbourSearch:
     cell_list_fns: object = None  # the one cell list every allocation carries (see allocate)
     build: object = None  # build(x_shifted, nbrs) -> nbrs: the dense rebuild
     threshold_sq: float = 0.0  # (skin/4)^2: update rebuilds past this squared move
+    allocator: object = None  # allocate(x_shifted) -> nbrs: jax-md's dense allocate, jitted
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
 
     def allocate(self, x, capacity: int | None = None):
-        with quiet():
-            nbrs = self.fns.allocate(self.shift(x))
+        if self.allocator is not None:
+            nbrs = self.allocator(self.shift(jnp.asarray(x)))
+        else:
+            with quiet():
+                nbrs = self.fns.allocate(self.shift(x))
         if nbrs.cell_list_fn is not None and self.cell_list_fns is not None:
             # jax-md makes new cell-list functions at every allocation, equal to these
             # (same box, cell size, multiplier); they are the list's static pytree data,
@@ -137,8 +141,10 @@ def make(cfg, *, warn: bool = True, capacity_multiplier: float = 1.25) -> Neighb
 
     ``capacity_multiplier`` also sets the cell list's spare room per cell; the run
     raises it after an overflow.  jax-md has no 1D cell list, so 1D runs use all pairs.
-    Memoised on (cfg, capacity_multiplier): the same configuration gets the same
-    search, so the programs compiled on it (jax-md's, and jaxsph's chunks) are reused.
+    Memoised on (the configuration's geometry and list fields, capacity_multiplier):
+    configurations that differ only in their physics (effects, EOS, guards, ...) get the
+    same search, so the programs compiled on it (the allocation, jax-md's update, and
+    jaxsph's chunks) are reused; its ``cfg`` holds those fields alone.
     """
     if warn and (cfg.dim == 1 or not uses_cell_list(cfg)):
         why = ("jax-md has no cell list in 1D" if cfg.dim == 1 else
@@ -146,7 +152,15 @@ def make(cfg, *, warn: bool = True, capacity_multiplier: float = 1.25) -> Neighb
                f"some axis")
         warnings.warn(f"{why}, so the neighbour list is built from all pairs "
                       f"(time and memory ~ N^2 per rebuild)", RuntimeWarning, stacklevel=2)
-    return _make(cfg, float(capacity_multiplier))
+    return _make(search_config(cfg), float(capacity_multiplier))
+
+
+def search_config(cfg):
+    """The part of ``cfg`` a neighbour search depends on (geometry, kernel support, skin,
+    list format), in a Config whose other fields are the defaults."""
+    return type(cfg)(dim=cfg.dim, lo=cfg.lo, hi=cfg.hi, periodic=cfg.periodic, dx=cfg.dx,
+                     h_max=cfg.h_max, kernel=cfg.kernel, skin=cfg.skin,
+                     neighbour_format=cfg.neighbour_format, dtype=cfg.dtype)
 
 
 @functools.lru_cache(maxsize=64)
@@ -164,12 +178,68 @@ def _make(cfg, capacity_multiplier: float) -> NeighbourSearch:
     cells = None if all_pairs else partition.cell_list(jnp.asarray(box), r_list,
                                                        capacity_multiplier)
     thr = 0.5 * cfg.skin
-    build = None
+    fns = make_fns(thr)
+    build = allocator = None
     if cfg.neighbour_format == "dense":
         # jax-md's own cut-off arithmetic, so both builds list the same pairs
         build = dense_build(disp, ((r_list - thr) + thr) ** 2, cfg.dim, cells is not None)
-    return NeighbourSearch(make_fns(thr), cell_origin(cfg), cfg, make_fns(0.0), cells,
-                           build, float((np.float32(thr) / np.float32(2)) ** 2))
+        allocator = dense_allocator(build, fns.update, cells, jnp.asarray(box),
+                                    (r_list - thr) + thr, capacity_multiplier)
+    return NeighbourSearch(fns, cell_origin(cfg), cfg, make_fns(0.0), cells,
+                           build, float((np.float32(thr) / np.float32(2)) ** 2), allocator)
+
+
+def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multiplier: float):
+    """allocate(x) -> nbrs: jax-md's dense ``allocate`` (same rows, capacities and error
+    bits), in two compiled programs.
+
+    jax-md's allocate runs its cell list eagerly, op by op, because the cell capacity
+    is data-dependent: some 30 primitives, each compiled on its first use at a new
+    particle count (about 2 s for a scene on the 2-core CPU), and then three jitted
+    functions made anew for every search.  Here the largest cell filling (jax-md's own
+    ``count_cell_filling``) is one program; the capacities follow on the host as
+    jax-md computes them (int(filling * multiplier); int(occupancy * multiplier),
+    capped at the candidates and at N - 1), and the rows come from ``build`` at the
+    candidates' full width, cut to that capacity."""
+    pec = partition.PartitionErrorCode
+    fmt = partition.NeighborListFormat.Dense
+    if cells is not None:
+        # jax-md's count_cell_filling(x, box, cell size), its constants evaluated here
+        dim = box.shape[0]
+        box_np = np.asarray(box).reshape(1, -1)  # as jax-md's cell_list keeps it
+        _, cell_size, _, _ = partition._cell_dimensions(dim, box_np, cutoff)
+        _, cell_size, per_side, count = partition._cell_dimensions(dim, box_np, cell_size)
+        hash_mult = partition._compute_hash_constants(dim, per_side)
+
+        @jax.jit
+        def filling(x):
+            ids = jnp.mod(jnp.array(x / cell_size, dtype=jnp.int32), per_side)
+            cell = jnp.sum(ids * hash_mult, axis=1)
+            return jnp.max(jax.ops.segment_sum(jnp.ones_like(cell), cell, count))
+    @jax.jit
+    def allocate_rows(x, nbrs):
+        return build(x, nbrs)
+
+    def allocate(x):
+        n, dim = x.shape
+        cell_cap, width = None, n
+        if cells is not None:
+            cell_cap = int(int(filling(x)) * capacity_multiplier)
+            width = cell_cap * 3 ** dim
+        err = partition.PartitionError(jnp.zeros((), jnp.uint8))
+        wide = partition.NeighborList(
+            jnp.full((n, min(width, n)), n, jnp.int32), x, err, cell_cap, n, fmt,
+            None if cells is None else cutoff, cells, update_fn)
+        with quiet():
+            wide = allocate_rows(x, wide)
+        idx = np.asarray(wide.idx)
+        occ = int(np.max(np.sum(idx < n, axis=1), initial=0))
+        cap = min(int(occ * capacity_multiplier), width, n - 1)
+        code = int(wide.error.code) | (int(pec.NEIGHBOR_LIST_OVERFLOW) if occ > cap else 0)
+        return wide.set(idx=jnp.asarray(idx[:, :cap]), max_occupancy=cap,
+                        error=partition.PartitionError(jnp.asarray(code, jnp.uint8)))
+
+    return allocate
 
 
 def dense_build(displacement, cutoff_sq: float, dim: int, cells: bool = True):

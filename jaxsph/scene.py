@@ -1089,8 +1089,7 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     import jax.numpy as jnp
 
     from . import eos as eos_mod, neighbours, timestep
-    from .rhs import make_rhs
-    from .simulate import plan_steps
+    from .simulate import make_step, plan_steps
     from .state import Config, Params, State
 
     f = jnp.float64 if dtype == "float64" else jnp.float32
@@ -1169,9 +1168,11 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         search = neighbours.make(cfg, warn=False)
-    nbrs = search.allocate(state.x)
+    # the list and the first carry as the Simulation makes them: one program for both
+    nbrs = neighbours.allocate_with_room(search, state.x)
     with neighbours.quiet():
-        rates, aux = jax.jit(make_rhs(cfg))(state, params, nbrs.idx)
+        carry0 = jax.jit(make_step(cfg)[0])(state, params, nbrs.idx)
+    rates, aux = carry0.rates, carry0.aux
     limits = timestep.limits(state, params, rates, aux, cfg)
     dt_lim = min(limits.values())
     if not math.isfinite(dt_lim):

@@ -177,14 +177,27 @@ def _wrap_periodic(cfg: Config):
     return wrap
 
 
-@functools.lru_cache(maxsize=64)
+#: Config fields that only the chunk reads (block length, guards): the step ignores them
+CHUNK_ONLY_FIELDS = ("rebuild_every", "density_range")
+
+
 def make_step(cfg: Config):
-    """step(carry, idx, params) -> carry: one time step with a fixed neighbour list.
+    """(init, step, rhs): ``step(carry, idx, params) -> carry`` is one time step with a
+    fixed neighbour list, ``init(state, params, idx) -> carry`` the carry it starts from.
 
     This and :func:`make_chunk` are memoised on their (static) arguments, as
     :func:`jaxsph.rhs.make_rhs` and :func:`jaxsph.neighbours.make` are: a loop of runs
     of one configuration (a parameter study, a test suite) builds each program once, and
-    JAX's caches then compile it once, since its Python function is the same object."""
+    JAX's caches then compile it once, since its Python function is the same object.
+    The step does not depend on :data:`CHUNK_ONLY_FIELDS`, so configurations that differ
+    only there share it (the scene loader's initial rates and the run's first carry are
+    then one program)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(Config)}
+    return _make_step(cfg.replace(**{k: defaults[k] for k in CHUNK_ONLY_FIELDS}))
+
+
+@functools.lru_cache(maxsize=64)
+def _make_step(cfg: Config):
     rhs = make_rhs(cfg)
     integ = integrators.get(cfg)
 
@@ -354,7 +367,7 @@ def clear_caches():
     :func:`jaxsph.rhs.make_rhs`, :func:`jaxsph.neighbours.make`), so that JAX can free
     their compiled code; the next run of each configuration compiles again.  Results do
     not depend on it: every memoised builder is a pure function of its arguments."""
-    for f in (make_chunk, make_step, _diagnostics, make_rhs, neighbours._make):
+    for f in (make_chunk, _make_step, _diagnostics, make_rhs, neighbours._make):
         f.cache_clear()
 
 

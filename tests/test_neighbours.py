@@ -164,3 +164,39 @@ def test_dense_build_is_jax_mds_update(dim, periodic, x64, h):
         codes.add(int(a.error.code))
     assert codes >= {0, 1}  # a clean list and a list overflow
     assert any(c & 2 for c in codes) == cells  # the cell list's overflow
+
+
+@pytest.mark.parametrize("dim,periodic,x64,h,mult", [
+    (2, (True, True), False, 0.05, 1.25), (2, (False, True), True, 0.05, 2.0),
+    (3, (False, True, False), False, 0.08, 1.25),
+    (1, (False,), True, 0.01, 1.25), (2, (True, False), False, 0.2, 1.5)])  # all pairs
+def test_dense_allocate_is_jax_mds_allocate(dim, periodic, x64, h, mult):
+    """The dense allocation (compiled, neighbours.dense_allocator) gives jax-md's own
+    eager ``allocate`` bit for bit: rows, capacity, cell-list capacity, cell size and
+    error bits, with clustered particles (uneven cells) and a raised multiplier."""
+    rng = np.random.default_rng(2 + dim)
+    n = 500
+    cfg = cfg_for(dim=dim, lo=0.0, hi=1.0, h=h, periodic=periodic,
+                  neighbour_format="dense", skin=0.02,
+                  dtype="float64" if x64 else "float32")
+    dt = jnp.float64 if x64 else jnp.float32
+    x = rng.uniform(0, 1, (n, dim))
+    x[: n // 5] = 0.3 + 0.1 * rng.uniform(0, 1, (n // 5, dim))  # a cluster
+    x = jnp.asarray(x, dt)
+    search = neighbours.make(cfg, warn=False, capacity_multiplier=mult)
+    assert search.allocator is not None
+    ours = search.allocate(x)
+    with neighbours.quiet():
+        ref = search.fns.allocate(search.shift(x))
+    np.testing.assert_array_equal(np.asarray(ours.idx), np.asarray(ref.idx))
+    np.testing.assert_array_equal(np.asarray(ours.reference_position),
+                                  np.asarray(ref.reference_position))
+    assert ours.idx.dtype == ref.idx.dtype
+    assert (ours.max_occupancy, ours.cell_list_capacity, ours.cell_size, ours.format) == (
+        ref.max_occupancy, ref.cell_list_capacity, ref.cell_size, ref.format)
+    assert int(ours.error.code) == int(ref.error.code) == 0
+    # the list updates as jax-md's does (its update_fn is jax-md's update)
+    moved = search.shift(x + jnp.asarray(rng.uniform(-1, 1, x.shape) * 0.01, dt))
+    with neighbours.quiet():
+        a, b = ours.update(moved), search.fns.update(moved, ref)
+    np.testing.assert_array_equal(np.asarray(a.idx), np.asarray(b.idx))
