@@ -1,6 +1,4 @@
 """Neighbour lists against brute force; overflow is detected and handled."""
-import itertools
-
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,17 +9,16 @@ from helpers import cfg_for
 
 
 def _brute(x, cfg, rc=None):
+    """Every ordered pair (i, j), i != j, closer than rc (minimum image on periodic
+    axes): all N^2 distances, as NumPy arrays."""
     rc = get_kernel(cfg.kernel).kappa * cfg.h_max if rc is None else rc
     box = np.array(cfg.box)
-    out = set()
-    for i, j in itertools.permutations(range(len(x)), 2):
-        d = x[i] - x[j]
-        for a in range(cfg.dim):
-            if cfg.periodic[a]:
-                d[a] -= box[a] * np.round(d[a] / box[a])
-        if np.linalg.norm(d) < rc:
-            out.add((i, j))
-    return out
+    d = x[:, None, :] - x[None, :, :]
+    per = np.array(cfg.periodic)
+    d = np.where(per, d - box * np.round(d / box), d)
+    close = np.linalg.norm(d, axis=-1) < rc
+    np.fill_diagonal(close, False)
+    return set(zip(*(a.tolist() for a in np.nonzero(close))))
 
 
 def _listed(nbrs, n, fmt):
@@ -79,9 +76,7 @@ def test_forced_rebuild_lists_the_same_pairs_as_an_update(fmt):
     reb = _listed(search.rebuild(jnp.asarray(x2), nbrs), 300, fmt)
     assert upd == reb
     rc = neighbours.cutoff(cfg)  # every pair closer than kappa h_max + skin is listed
-    within = {(i, j) for i in range(300) for j in range(300) if i != j and np.linalg.norm(
-        (x2[i] - x2[j]) - np.round(x2[i] - x2[j])) < rc}
-    assert within == reb
+    assert _brute(x2, cfg, rc) == reb
 
 
 def test_overflow_is_flagged_and_capacity_grows():
