@@ -212,7 +212,7 @@ def _make_step(cfg: Config):
 
 @functools.lru_cache(maxsize=64)
 def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
-               members: bool = False):
+               members: bool = False, stoppable: bool = False):
     """chunk(carry, nbrs, params, step0) -> (carry, nbrs, flags, first_bad_step).
 
     ``n_blocks`` blocks of ``cfg.rebuild_every`` steps.  ``checkpoint``: 'none',
@@ -228,9 +228,15 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
     steps are vmapped, and the neighbour lists of all members are rebuilt together
     when any member needs it (one ``lax.cond`` outside the vmap).  Flags and
     first_bad_step are then per member.
+
+    ``stoppable=True``: ``chunk(carry, nbrs, params, step0, stop)`` leaves the carry as
+    it is after step ``stop`` (a traced step count; the later steps and block starts are
+    skipped by ``lax.cond``), so one program replays a frame up to any step.
     """
     if checkpoint not in CHECKPOINTS:
         raise ValueError(f"checkpoint={checkpoint!r}; choose one of {CHECKPOINTS}")
+    if stoppable and members:
+        raise ValueError("a stoppable chunk runs one member")
     _, step, _ = make_step(cfg)
     k = cfg.rebuild_every
     disp = displacement_fn(cfg)
@@ -239,14 +245,18 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
         step = jax.checkpoint(step, prevent_cse=False)
     wrap = _wrap_periodic(cfg)
 
-    def steps(carry, nbrs, params, flags, first_bad, n):
+    def steps(carry, nbrs, params, flags, first_bad, n, stop=None):
         """k steps with a fixed list: the guards, and the skin check against the build."""
         ov = jnp.where(nbrs.did_buffer_overflow, OVERFLOW, 0).astype(jnp.uint8)
         ref = nbrs.reference_position
 
         def one(cc, _):
             carry, flags, first_bad, n = cc
-            carry = step(carry, nbrs.idx, params)
+            if stop is None:
+                carry = step(carry, nbrs.idx, params)
+            else:
+                carry = lax.cond(n < stop, lambda c: step(c, nbrs.idx, params),
+                                 lambda c: c, carry)
             moved = jnp.sum(disp(search.shift(carry.state.x), ref) ** 2, axis=-1)
             f = _state_flags(carry.state, cfg) | _param_flags(params, cfg)
             f = f | jnp.where(jnp.any(moved > half_skin2), SKIN, 0).astype(jnp.uint8)
@@ -262,12 +272,17 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
         first_bad = jnp.where((ov != 0) & (before < 0), n - k, first_bad)
         return carry, flags, first_bad, n
 
-    def chunk(carry, nbrs, params, step0):
+    def chunk(carry, nbrs, params, step0, stop=None):
+        if stoppable == (stop is None):
+            raise TypeError("pass stop to a stoppable chunk, and only to one")
+
         def block(c, _):
             carry, nbrs, flags, first_bad, n = c
-            carry = wrap(carry)
+            carry = wrap(carry) if stop is None else lax.cond(n < stop, wrap, lambda c: c,
+                                                              carry)
             nbrs = search.update(carry.state.x, nbrs)
-            carry, flags, first_bad, n = steps(carry, nbrs, params, flags, first_bad, n)
+            carry, flags, first_bad, n = steps(carry, nbrs, params, flags, first_bad, n,
+                                               stop)
             return (carry, nbrs, flags, first_bad, n), None
 
         def block_members(c, _):
@@ -770,16 +785,16 @@ class Simulation:
     def _replay(self, step, first_bad):
         """The state right after step ``first_bad``, recomputed from the frame's start
         (at ``step``) with the same blocks and lists, so the report shows the particles
-        at the failing step (a crossing particle may be back out by the chunk's end)."""
+        at the failing step (a crossing particle may be back out by the chunk's end).
+        One program (a stoppable chunk of the frame's blocks) serves every replay of a
+        run: a report that needs the steps before and after the bad one compiles once."""
         k = self.cfg.rebuild_every
-        b, r = divmod(max(first_bad - step, 1) - 1, k)
-        carry, nbrs = self.carry, self.nbrs
+        need = -(-max(first_bad - step, 1) // k)
+        n_blocks = max(need, 1 if self.debug else self.spf // k)
+        chunk = jax.jit(make_chunk(self.cfg, self.search, n_blocks, stoppable=True))
         with neighbours.quiet():
-            if b:
-                chunk = jax.jit(make_chunk(self.cfg, self.search, b))
-                carry, nbrs, _, _ = chunk(carry, nbrs, self.params, step)
-            chunk = jax.jit(make_chunk(self.cfg.replace(rebuild_every=r + 1), self.search, 1))
-            carry, _, _, _ = chunk(carry, nbrs, self.params, step + b * k)
+            carry, _, _, _ = chunk(self.carry, self.nbrs, self.params, step,
+                                   max(first_bad, step + 1))
         return carry.state
 
     def _fail_skin(self, step, first_bad, dt):

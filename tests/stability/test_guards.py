@@ -426,3 +426,39 @@ def test_a_resumed_run_keeps_the_growth_bounds_reference(tmp_path, capsys):
     capsys.readouterr()
     assert stop(["run", str(path), "--resume", str(part), "--t-end", "0.45"]) == whole
     assert whole[1] == 24
+
+
+def test_a_report_replays_the_frame_to_the_failing_step_exactly():
+    """A report's particles are taken from the frame replayed up to the bad step
+    (Simulation._replay, one stoppable program).  Against plain steps with the list
+    updated at every block start (periodic wrap included): the state after step s equals
+    them to 1e-12 for s inside the first block, at a block's end, one past it and at the
+    frame's end, and differs from the state one step later by far more."""
+    import jax
+    from jaxsph.simulate import _wrap_periodic, make_step
+    from jaxsph.scene import load
+    sc = load(os.path.join(ROOT, "cases", "taylor_green_2d.toml"),
+              ["block.0.dx=0.1", 'scene.dtype="float64"', "time.output_every=0.05",
+               "sph.rebuild_every=4",  # a drift of 2: particles cross the periodic x = 1
+               'block.0.velocity=["2 - cos(2*pi*x)*sin(2*pi*y)", "sin(2*pi*x)*cos(2*pi*y)"]'],
+              t_end=0.05)
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=1,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    k, spf = sim.cfg.rebuild_every, sim.spf
+    assert k == 4 and spf >= 3 * k
+    step, wrap = jax.jit(make_step(sim.cfg)[1]), _wrap_periodic(sim.cfg)
+    carry, nbrs, plain, folded = sim.carry, sim.nbrs, [], 0
+    for i in range(spf):
+        if i % k == 0:  # a block start: positions folded into the box, the list updated
+            x = np.asarray(carry.state.x)
+            carry = wrap(carry)
+            folded += int(np.sum(np.asarray(carry.state.x) != x))
+            nbrs = sim.search.update(carry.state.x, nbrs)
+        carry = step(carry, nbrs.idx, sim.params)
+        plain.append(np.asarray(carry.state.x))
+    assert folded > 0  # the replay's block starts must fold them as the run does
+    for s in (2, k, k + 1, spf):
+        got = np.asarray(sim._replay(0, s).x)
+        np.testing.assert_allclose(got, plain[s - 1], rtol=0, atol=1e-12)
+        if s < spf:
+            assert np.max(np.abs(got - plain[s])) > 1e-9
