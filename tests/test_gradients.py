@@ -30,23 +30,32 @@ def _setup():
     return st, cfg, prm
 
 
-@pytest.mark.parametrize("name", ["alpha", "beta", "h_factor", "gamma"])
-def test_grad_matches_central_differences(name):
+@pytest.fixture(scope="module")
+def rollout_loss():
+    """(prm, loss(params) -> KE compiled, value_and_grad over every constant compiled):
+    one reverse pass gives d KE / d (each constant), so the parameters' tests share one
+    gradient program and one forward program."""
     st, cfg, prm = _setup()
     search = neighbours.make(cfg, warn=False)
     nbrs = search.allocate(st.x)
     roll = simulate.make_rollout(cfg, search, 50, checkpoint="block")
 
-    def loss(value):
-        p = dataclasses.replace(prm, **{name: value})
+    def loss(p):
         carry, flags = roll(st, p, nbrs)
         ke = 0.5 * jnp.sum(carry.state.m[:, None] * carry.state.v ** 2)
         return ke, flags
 
-    v0 = getattr(prm, name)
-    (val, flags), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(v0)
+    return prm, jax.jit(lambda p: loss(p)[0]), jax.jit(jax.value_and_grad(loss, has_aux=True))
+
+
+@pytest.mark.parametrize("name", ["alpha", "beta", "h_factor", "gamma"])
+def test_grad_matches_central_differences(name, rollout_loss):
+    prm, f, vg = rollout_loss
+    (val, flags), grads = vg(prm)
     assert int(flags) == 0
+    g = getattr(grads, name)
+    v0 = getattr(prm, name)
     eps = 1e-5 * float(v0)
-    f = jax.jit(lambda a: loss(a)[0])
-    fd = (f(v0 + eps) - f(v0 - eps)) / (2 * eps)
+    at = lambda a: dataclasses.replace(prm, **{name: jnp.asarray(a, v0.dtype)})  # noqa: E731
+    fd = (f(at(v0 + eps)) - f(at(v0 - eps))) / (2 * eps)
     assert float(g) == pytest.approx(float(fd), rel=2e-5, abs=1e-12 * abs(float(val)))
