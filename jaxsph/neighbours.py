@@ -31,7 +31,8 @@ from ._jaxmd import partition
 from .kernels import get as get_kernel
 from .pairs import displacement_fn
 
-__all__ = ["NeighbourSearch", "cutoff", "make", "with_capacity", "allocate_with_room",
+__all__ = ["NeighbourSearch", "cutoff", "make", "search_config", "with_capacity",
+           "allocate_with_room",
            "uses_cell_list", "fit_capacity", "row_counts", "overflow_kind",
            "cell_list_overflowed",
            "CAPACITY_STEP"]
@@ -77,7 +78,7 @@ class NeighbourSearch:
     cell_list_fns: object = None  # the one cell list every allocation carries (see allocate)
     build: object = None  # build(x_shifted, nbrs) -> nbrs: the dense rebuild
     threshold_sq: float = 0.0  # (skin/4)^2: update rebuilds past this squared move
-    allocator: object = None  # allocate(x_shifted) -> nbrs: jax-md's dense allocate, jitted
+    allocator: object = None  # allocate(x_shifted) -> nbrs: jax-md's dense allocate, compiled
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
@@ -216,6 +217,7 @@ def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multip
             ids = jnp.mod(jnp.array(x / cell_size, dtype=jnp.int32), per_side)
             cell = jnp.sum(ids * hash_mult, axis=1)
             return jnp.max(jax.ops.segment_sum(jnp.ones_like(cell), cell, count))
+
     @jax.jit
     def allocate_rows(x, nbrs):
         return build(x, nbrs)
