@@ -69,7 +69,8 @@ class NeighbourSearch:
     """allocate(x) -> list, update(x, list) -> list; ``shift`` maps x into the cell box.
 
     Compared and hashed by identity: :func:`make` returns the same object for the same
-    (cfg, capacity multiplier), so programs built on it can be memoised."""
+    (:func:`search_config` of cfg, capacity multiplier), so programs built on it can be
+    memoised."""
 
     fns: object
     origin: np.ndarray

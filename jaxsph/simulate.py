@@ -179,6 +179,8 @@ def _wrap_periodic(cfg: Config):
 
 #: Config fields that only the chunk reads (block length, guards): the step ignores them
 CHUNK_ONLY_FIELDS = ("rebuild_every", "density_range")
+_CHUNK_ONLY_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)
+                        if f.name in CHUNK_ONLY_FIELDS}
 
 
 def make_step(cfg: Config):
@@ -192,8 +194,7 @@ def make_step(cfg: Config):
     The step does not depend on :data:`CHUNK_ONLY_FIELDS`, so configurations that differ
     only there share it (the scene loader's initial rates and the run's first carry are
     then one program)."""
-    defaults = {f.name: f.default for f in dataclasses.fields(Config)}
-    return _make_step(cfg.replace(**{k: defaults[k] for k in CHUNK_ONLY_FIELDS}))
+    return _make_step(cfg.replace(**_CHUNK_ONLY_DEFAULTS))
 
 
 @functools.lru_cache(maxsize=64)
