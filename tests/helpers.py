@@ -42,3 +42,15 @@ def run_case(path, overrides=(), **kw):
                      steps_per_frame=sc.steps_per_frame, log=lambda m: None, **kw)
     sim.run(writer=lambda s, aux, t, step: frames.append((t, s, aux)))
     return sc, sim, frames
+
+
+def jaxsph_main(capsys, *args):
+    """``jaxsph ARGS`` through :func:`jaxsph.cli.main` in this process: (exit status,
+    stdout, stderr).  Refusals are checked this way: a process of its own costs about
+    3.5 s, mostly importing jax.  Each command keeps tests that start it as a user does
+    (exit status, no traceback, signals), in a process of its own."""
+    from jaxsph.cli import main
+    capsys.readouterr()  # what the test printed before is not the command's
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, err

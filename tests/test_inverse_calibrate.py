@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import jaxsph_main
 from inverse import calibrate, losses, problem, transforms
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -228,7 +229,9 @@ TG_BAD = [
                               "h_upper", "grid_2d", "key_typo", "bound_typo", "output_typo",
                               "twin_unread", "twin_negative", "vy_in_1d", "probe_points",
                               "huber_delta", "l2_delta"])
-def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
+def test_bad_calibration_file_one_line_exit_2(tmp_path, capsys, body, message):
+    """Each refused in ``jaxsph calibrate`` (its main, in this process; the command in a
+    process of its own: test_set_overrides_follow_the_files_case_set)."""
     f = tmp_path / "c.toml"
     if body in dict(TG_BAD):
         case = (f'[case]\nfile = "{ROOT}/cases/taylor_green_2d.toml"\n'
@@ -237,13 +240,11 @@ def test_bad_calibration_file_one_line_exit_2(tmp_path, body, message):
         case = (f'[case]\nfile = "{ROOT}/cases/sod_shock_tube_1d.toml"\n'
                 f'set = {json.dumps(TINY_SOD)}\nt_end = 0.002\n')
     f.write_text(f'{case}{body}\n')
-    r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "calibrate", str(f)],
-                       capture_output=True, text=True, cwd=ROOT,
-                       env={**os.environ, "PYTHONPATH": ROOT})
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("jaxsph: error: "), r.stderr
-    assert message in lines[0] and "Traceback" not in r.stderr
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f))
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxsph: error: "), err
+    assert message in lines[0]
 
 
 def test_progress_lines_every_n_iterations_after_a_pause_and_at_the_end():
@@ -261,13 +262,7 @@ def test_progress_lines_every_n_iterations_after_a_pause_and_at_the_end():
         calibrate.calibrate(loss, {"a": 1.0}, iterations=-1)
 
 
-def _calibrate_cli(*args):
-    return subprocess.run([sys.executable, "-m", "jaxsph.cli", "calibrate", *args],
-                          capture_output=True, text=True, cwd=ROOT,
-                          env={**os.environ, "PYTHONPATH": ROOT})
-
-
-def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path):
+def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path, capsys):
     """A history path in a missing directory (found after a 34-minute fit before), a
     negative budget (ran, printed loss nan, exit 0), and --set time.t_end on a file whose
     [case] t_end sets the run's length (accepted, ignored, and it changed dt): one line,
@@ -294,27 +289,27 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
             (["--set", "time.t_end=0.001"], "case.t_end: the run's length is [case] t_end "
                                             "here, not the scene's time.t_end: give it with "
                                             "--t-end")):
-        r = _calibrate_cli(str(f), *args)
-        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-        assert why in r.stderr and "iter " not in r.stderr, r.stderr
+        rc, _, err = jaxsph_main(capsys, "calibrate", str(f), *args)
+        assert rc == 2 and len(err.strip().splitlines()) == 1, err
+        assert why in err and "iter " not in err, err
     assert earlier.read_text() == "an earlier fit's history"
     # the file's own [output] history too, before anything is loaded or run (it was
     # refused after the twin reference had run: minutes for a dam break)
     g = tmp_path / "g.toml"
     g.write_text(f.read_text() + f'[output]\nhistory = "{earlier}"\n[loss]\ntype = "l3"\n')
-    r = _calibrate_cli(str(g))
-    assert r.returncode == 2 and r.stderr.splitlines() == [
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(g))
+    assert rc == 2 and err.splitlines() == [
         f"jaxsph: error: {earlier}: output file exists; pass --overwrite to replace it"]
-    r = _calibrate_cli(str(f), "--t-end", "0.001", "--iterations", "0", "--history",
-                       str(earlier), "--overwrite")
-    assert r.returncode == 0, r.stderr
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f), "--t-end", "0.001", "--iterations",
+                             "0", "--history", str(earlier), "--overwrite")
+    assert rc == 0, err
     hist = json.loads(earlier.read_text())
     assert hist["iterations"] == 0 and len(hist["history"]) == 1
     # the HDF5 history holds the same record (it lacked the initial loss, the iteration
     # counts, the twin's truth and the timings)
-    r = _calibrate_cli(str(f), "--t-end", "0.001", "--iterations", "0", "--history",
-                       str(tmp_path / "h.h5"))
-    assert r.returncode == 0, r.stderr
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f), "--t-end", "0.001", "--iterations",
+                             "0", "--history", str(tmp_path / "h.h5"))
+    assert rc == 0, err
     import h5py
     with h5py.File(tmp_path / "h.h5") as h:
         for k in ("loss", "reason", "iterations", "best_iteration", "initial_loss"):
@@ -327,8 +322,8 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
         np.testing.assert_array_equal(h["history/loss"][:], [e["loss"] for e in hist["history"]])
     pb = problem.load(f, {"case.t_end": 0.001})
     assert pb.model.n_steps * float(pb.model.scene.params.dt) == pytest.approx(0.001)
-    assert f"{pb.model.n_steps} steps" in r.stderr.splitlines()[0]
-    assert r.stderr.splitlines()[0].endswith("forward-mode gradient (one jvp per fitted constant)")
+    assert f"{pb.model.n_steps} steps" in err.splitlines()[0]
+    assert err.splitlines()[0].endswith("forward-mode gradient (one jvp per fitted constant)")
 
 
 def test_a_json_history_is_strict_json_after_a_non_finite_loss(tmp_path):

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
+from helpers import jaxsph_main
 from inverse import sweep
 from jaxsph.cli import main
 from jaxsph.scene import load
@@ -190,18 +191,18 @@ def test_an_h_factor_its_dummy_walls_cannot_hold_is_refused():
         sweep.run_sweep(sc, {"h_factor": np.array([2.0, 2.2])}, keep_frames=False)
 
 
-def test_a_surge_front_where_it_means_nothing_is_refused():
+def test_a_surge_front_where_it_means_nothing_is_refused(capsys):
     """The front is the fluid's largest x near the floor: Taylor-Green wraps x and the
     tube is 1D (x is also the vertical).  Both refuse it, on the command line before it
     announces the sweep; the dam break, with a floor and walls, reports it."""
     sc = load(TG, SMALL, t_end=0.02)
     with pytest.raises(sweep.SweepError, match="--observable front: .*periodic x axis"):
         sweep.run_sweep(sc, {"mu": np.array([0.01, 0.02])}, observable="front")
-    r = _jaxsph("sweep", SOD, "--param", "alpha=0.5,1", "--observable", "front",
-                "--out", os.devnull)
-    assert r.returncode == 2 and r.stderr.splitlines() == [
+    rc, _, err = jaxsph_main(capsys, "sweep", SOD, "--param", "alpha=0.5,1", "--observable",
+                             "front", "--out", os.devnull)
+    assert rc == 2 and err.splitlines() == [
         "jaxsph: error: --observable front: the surge front needs a floor below the fluid "
-        "(dim >= 2); this scene is 1D, where x is also the vertical axis"], r.stderr
+        "(dim >= 2); this scene is 1D, where x is also the vertical axis"], err
     dam = load(os.path.join(ROOT, "cases", "dam_break_2d.toml"),
                ["block.0.dx=0.005715", "block.1.dx=0.005715",
                 "time.output_every=0.002"], t_end=0.002)
@@ -221,7 +222,7 @@ def test_a_surge_front_where_it_means_nothing_is_refused():
     (TG, "effects.physical_viscosity.mu", "mu", 0.0),
     (TG, "eos.p_background", "p_background", -1.0),
 ], ids=["alpha", "beta", "h_factor", "gamma", "c0", "mu", "p_background"])
-def test_a_member_value_no_scene_file_accepts_is_refused(case, key, name, bad):
+def test_a_member_value_no_scene_file_accepts_is_refused(capsys, case, key, name, bad):
     """A scene file refuses alpha = -1 (anti-dissipation), c0 = -10, mu = 0, ...; a sweep
     member with that value is refused the same way, before anything runs, instead of
     running a model that is not one (jaxsph.state.PARAM_DOMAINS)."""
@@ -233,12 +234,11 @@ def test_a_member_value_no_scene_file_accepts_is_refused(case, key, name, bad):
     with pytest.raises(sweep.SweepError, match=f"--param {name} must be .*got {bad:g}"):
         sweep.run_sweep(sc, {name: np.array([good, bad])}, keep_frames=False)
     if name == "alpha":  # the command line says so before it announces the sweep
-        r = subprocess.run([sys.executable, "-m", "jaxsph.cli", "sweep", case, "--param",
-                            f"alpha={good},{bad}", "--out", os.devnull], capture_output=True,
-                           text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
-        assert r.returncode == 2 and r.stderr.splitlines() == [
+        rc, _, err = jaxsph_main(capsys, "sweep", case, "--param", f"alpha={good},{bad}",
+                                 "--out", os.devnull)
+        assert rc == 2 and err.splitlines() == [
             f"jaxsph: error: --param alpha must be >= 0, got {bad:g}, which no scene file "
-            "would accept"], r.stderr
+            "would accept"], err
 
 
 def test_members_report_dt_against_their_own_time_step_limit():
@@ -328,9 +328,9 @@ def test_cli_sweep_writes_member_axis(tmp_path, capsys):
         ke = 0.5 * np.sum((m * np.sum(v ** 2, -1))[:, fluid], -1)
         np.testing.assert_allclose(ke, f["summary/kinetic_energy"][:], rtol=1e-12)
         assert f["flags"][:].tolist() == [0, 0, 0, 0]
-    r = _jaxsph("sweep", TG, "--param", "alpah=0:1:2")
-    assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines() == [
+    rc, _, err = jaxsph_main(capsys, "sweep", TG, "--param", "alpah=0:1:2")
+    assert rc == 2
+    assert err.strip().splitlines() == [
         "jaxsph: error: --param: unknown parameter 'alpah' (did you mean 'alpha'?); known: "
         "h_factor, alpha, beta, phi_factor, c0, rho0, gamma, mu, gas_rt_m, wall_D, wall_r0, shift_A, delta, p_background"]
 
@@ -338,6 +338,7 @@ def test_cli_sweep_writes_member_axis(tmp_path, capsys):
 SHARDED = r"""
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
+from helpers import jaxsph_main
 from inverse import sweep
 from jaxsph.scene import load
 sc = load({tg!r}, {small!r}, t_end=0.02)
@@ -374,13 +375,13 @@ def test_member_axis_sharded_over_four_cpu_devices(tmp_path):
         assert not any(op in t for t in sharded), op
 
 
-def test_cli_sweep_refuses_an_unwritable_output_before_it_runs(tmp_path):
+def test_cli_sweep_refuses_an_unwritable_output_before_it_runs(tmp_path, capsys):
     """--out in a missing directory: one line, exit 2, before the sweep is announced (it
     used to run every member, then lose them all to a traceback from h5py)."""
     out = tmp_path / "nodir" / "s.h5"
-    r = _jaxsph("sweep", TG, "--param", "mu=0.01,0.02", "--t-end", "0.02", "--out", str(out),
-                *sum([["--set", s] for s in SMALL], []))
-    assert r.returncode == 2 and r.stderr.splitlines() == [
+    rc, _, err = jaxsph_main(capsys, "sweep", TG, "--param", "mu=0.01,0.02", "--t-end", "0.02",
+                             "--out", out, *sum([["--set", s] for s in SMALL], []))
+    assert rc == 2 and err.splitlines() == [
         f"jaxsph: error: {out}: cannot write output: directory {out.parent} does not exist"]
     # a name another format goes under (the file was HDF5 under 'm.json')
     out = tmp_path / "m.json"
