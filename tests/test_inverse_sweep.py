@@ -338,7 +338,6 @@ def test_cli_sweep_writes_member_axis(tmp_path, capsys):
 SHARDED = r"""
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
-from helpers import jaxsph_main
 from inverse import sweep
 from jaxsph.scene import load
 sc = load({tg!r}, {small!r}, t_end=0.02)
