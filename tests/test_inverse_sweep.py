@@ -291,25 +291,31 @@ def test_wall_crossing_flag():
     assert bool(sweep._wall_crossing(s2, sc.cfg))
 
 
-def test_cli_sweep_splits_the_cpu_into_devices_with_the_same_results(tmp_path):
+def test_cli_sweep_splits_the_cpu_into_devices_with_the_same_results(tmp_path, capsys):
     """``jaxsph sweep --cpu-devices 2`` (a process of its own, as a user runs it) shards
     the members over two CPU devices; every stored field equals the one-device run's
     bit for bit (members are independent: no cross-device arithmetic; in this case the
-    batches also rebuild their lists at the same steps, which a split need not do)."""
+    batches also rebuild their lists at the same steps, which a split need not do).
+    The one-device run is ``--cpu-devices 1`` in this process (its one CPU device)."""
     runs = {}
     for k in (2, 1):
         out = tmp_path / f"s{k}.h5"
-        r = _jaxsph("sweep", TG, "--param", "mu=0.005:0.05:5", "--t-end", "0.02", "--out",
-                    str(out), "--cpu-devices", str(k), *sum([["--set", s] for s in SMALL], []))
-        assert r.returncode == 0, r.stderr
-        assert f"5 members on {k} device(s)" in r.stderr
+        args = ("sweep", TG, "--param", "mu=0.005:0.05:5", "--t-end", "0.02", "--out",
+                str(out), "--cpu-devices", str(k), *sum([["--set", s] for s in SMALL], []))
+        if k == 1:
+            rc, _, err = jaxsph_main(capsys, *args)
+        else:
+            r = _jaxsph(*args)
+            rc, err = r.returncode, r.stderr
+        assert rc == 0, err
+        assert f"5 members on {k} device(s)" in err
         with h5py.File(out) as f:
             runs[k] = {key: f[key][:] for key in ("position", "velocity", "density", "flags",
                                                   "summary/kinetic_energy")}
     for key, a in runs[1].items():
         np.testing.assert_array_equal(runs[2][key], a, err_msg=key)
-    r = _jaxsph("sweep", TG, "--param", "mu=0:1:2", "--cpu-devices", "-1")
-    assert r.returncode == 2 and r.stderr.strip() == (
+    rc, _, err = jaxsph_main(capsys, "sweep", TG, "--param", "mu=0:1:2", "--cpu-devices", "-1")
+    assert rc == 2 and err.strip() == (
         "jaxsph: error: the CPU device count must be >= 0 (0: one per core), not -1")
 
 

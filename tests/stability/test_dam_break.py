@@ -82,8 +82,11 @@ def _check(sc, sim, frames):
     return worst
 
 
+@pytest.mark.slow
 def test_dam_break_to_t8_quick():
-    """a/10 (728 particles, 7,686 steps).  Measured: E/E0 at most 1.0023 (the start's
+    """a/10 (728 particles, 7,686 steps; 27 s in the suite, so with -m slow: the default
+    run keeps the harder low-viscosity run below to T* = 8 under the same bounds, and
+    the validation's dam break against Martin & Moyce to T* = 3).  Measured: E/E0 at most 1.0023 (the start's
     elastic energy; 0.254 at T* = 8), max |rho/rho0 - 1| 0.071 (at the impact), max
     |v| 0.89 of Ritter's front speed.  What keeps it stable: cfl 0.5 (at the default 0.9 the impact drives
     dt 1.24x over the viscous limit and the re-check stops the run at t = 0.229 s,
