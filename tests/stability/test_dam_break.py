@@ -3,8 +3,8 @@ T* = t sqrt(g / a) = 8, and the same with low viscosity (alpha = 0.01).
 
 Cases: ``cases/dam_break_2d_long.toml`` and ``cases/dam_break_2d_low_viscosity.toml``
 (Martin & Moyce column a x 2a, tank 5a x 6a, Adami dummy walls, cubic spline,
-h = 1.3 dx, continuity density, leapfrog, cfl 0.5).  The quick tests run them at a/10,
-the slow ones at the files' a/20.  Each run must finish (no guard fired: finite fields,
+h = 1.3 dx, continuity density, leapfrog, cfl 0.5).  The quick tests run them at a/10
+(the alpha = 0.1 one with -m slow), the slow ones at the files' a/20.  Each run must finish (no guard fired: finite fields,
 no wall crossing, no particle out of the domain, density in [0.5, 2] rho0), conserve
 mass exactly, and keep these bounds at every frame:
 
