@@ -28,8 +28,12 @@ def _fit(pb):
 
 def test_twin_recovers_alpha_beta_small_tube():
     """cases/calibrate_sod_twin.toml on a 1/10-resolution tube (90 fluid particles) to t = 0.03 (the case's
-    size is the slow test below): truth alpha 0.6, beta 1.4 within 2%, <= 200 iterations."""
-    pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.03})
+    size is the slow test below): truth alpha 0.6, beta 1.4 within 2%, <= 200 iterations.
+    Stored steps (checkpoint 'none', the same gradient as the file's 'nested'), as in
+    notebooks/06_calibration.ipynb: the suite then compiles this fit's programs once
+    (the run's XLA cache), 14 to 20 s of the two."""
+    pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.03,
+                             "case.checkpoint": "none"})
     fit = _fit(pb)
     assert fit.iterations <= 200
     for k, v in pb.truth.items():
