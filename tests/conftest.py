@@ -34,6 +34,15 @@ def pytest_xdist_auto_num_workers(config):
     return max(1, min(cores or 1, 4))
 
 
+def pytest_collection_modifyitems(session, config, items):
+    """The notebooks first: each runs 10 to 80 s in a kernel of its own, the longest
+    tests of the suite, and a long test left to the end of a worker's share keeps the
+    run waiting on one core (longest first is the classic remedy).  The rest keep their
+    order."""
+    items.sort(key=lambda it: 0 if it.nodeid.startswith("tests/test_notebooks.py::test_notebook_runs")
+               else 1)
+
+
 def pytest_unconfigure(config):
     if _OWN_CACHE is not None:
         shutil.rmtree(_OWN_CACHE, ignore_errors=True)
