@@ -32,10 +32,8 @@ from .kernels import get as get_kernel
 from .pairs import displacement_fn
 
 __all__ = ["NeighbourSearch", "cutoff", "make", "search_config", "with_capacity",
-           "allocate_with_room",
-           "uses_cell_list", "fit_capacity", "row_counts", "overflow_kind",
-           "cell_list_overflowed",
-           "CAPACITY_STEP"]
+           "allocate_with_room", "uses_cell_list", "fit_capacity", "row_counts",
+           "overflow_kind", "cell_list_overflowed", "CAPACITY_STEP"]
 
 #: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
 CAPACITY_STEP = 0.25

@@ -39,8 +39,8 @@ def pytest_collection_modifyitems(session, config, items):
     tests of the suite, and a long test left to the end of a worker's share keeps the
     run waiting on one core (longest first is the classic remedy).  The rest keep their
     order."""
-    items.sort(key=lambda it: 0 if it.nodeid.startswith("tests/test_notebooks.py::test_notebook_runs")
-               else 1)
+    first = "tests/test_notebooks.py::test_notebook_runs"
+    items.sort(key=lambda it: not it.nodeid.startswith(first))  # stable: others in order
 
 
 def pytest_unconfigure(config):

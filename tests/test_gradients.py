@@ -32,9 +32,9 @@ def _setup():
 
 @pytest.fixture(scope="module")
 def rollout_loss():
-    """(prm, loss(params) -> KE compiled, value_and_grad over every constant compiled):
-    one reverse pass gives d KE / d (each constant), so the parameters' tests share one
-    gradient program and one forward program."""
+    """(prm, loss(params) -> KE compiled, (KE, flags, d KE / d params) at prm): one
+    reverse pass gives the derivative for every constant, so the parameters' tests share
+    one gradient evaluation and one forward program."""
     st, cfg, prm = _setup()
     search = neighbours.make(cfg, warn=False)
     nbrs = search.allocate(st.x)
@@ -45,13 +45,13 @@ def rollout_loss():
         ke = 0.5 * jnp.sum(carry.state.m[:, None] * carry.state.v ** 2)
         return ke, flags
 
-    return prm, jax.jit(lambda p: loss(p)[0]), jax.jit(jax.value_and_grad(loss, has_aux=True))
+    (val, flags), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(prm)
+    return prm, jax.jit(lambda p: loss(p)[0]), (val, flags, grads)
 
 
 @pytest.mark.parametrize("name", ["alpha", "beta", "h_factor", "gamma"])
 def test_grad_matches_central_differences(name, rollout_loss):
-    prm, f, vg = rollout_loss
-    (val, flags), grads = vg(prm)
+    prm, f, (val, flags, grads) = rollout_loss
     assert int(flags) == 0
     g = getattr(grads, name)
     v0 = getattr(prm, name)
