@@ -23,6 +23,11 @@ if "PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not i
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+# Start the CPU backend now, with its one device: ``jaxsph sweep`` called in process
+# (tests/helpers.jaxsph_main) splits the CPU into one device per core when JAX has not
+# started yet (inverse.sweep.split_cpu), and a worker whose first JAX work was such a call
+# ran every later test on two devices, so a test's device set hung on the schedule.
+jax.devices()
 
 
 def pytest_xdist_auto_num_workers(config):

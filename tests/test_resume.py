@@ -82,13 +82,14 @@ def test_interrupted_run_resumes_bitwise(tmp_path, monkeypatch, capsys, uninterr
     with monkeypatch.context() as m:
         _interrupt_after(m, 2)  # the initial frame and one more
         rc = main(["run", scene, "--out", part, "--quiet", *args])
-    assert rc == 130
     err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 130, err
     assert err[-1].startswith("jaxsph: stopped by SIGINT after step "), err
     assert f"2 frames kept in {part} (continue with --resume {part})" in err[-1]
     assert len(output.read(part)["time"]) == 2
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
-    assert main(["run", scene, "--resume", part, "--quiet", *args]) == 0
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, (  # restored
+        signal.getsignal(signal.SIGINT))
+    assert main(["run", scene, "--resume", part, "--quiet", *args]) == 0, capsys.readouterr()
     _assert_bitwise(_final(full), _final(part))
 
 
