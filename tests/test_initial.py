@@ -82,8 +82,9 @@ def test_its_derivative_matches_central_differences(case, sets, name, field):
 
     v0 = float(getattr(sc.params, name))
     eps = 1e-6 * v0
-    fd = (f(v0 + eps) - f(v0 - eps)) / (2 * eps)
-    ad = jax.grad(f)(jnp.asarray(v0))
+    fj = jax.jit(f)  # one program each (eagerly, every op of the state compiled alone)
+    fd = (fj(v0 + eps) - fj(v0 - eps)) / (2 * eps)
+    ad = jax.jit(jax.grad(f))(jnp.asarray(v0))
     assert abs(float(fd)) > 0
     assert float(ad) == pytest.approx(float(fd), rel=1e-6)
 
@@ -166,7 +167,7 @@ def test_a_fits_gradient_through_the_initial_state_matches_central_differences(t
     assert pb.model.n_steps >= 20
     loss = jax.jit(lambda g: pb.loss_fn({"gamma": g})[0])
     g0, eps = 1.45, 1.45e-6
-    ad = float(jax.grad(loss)(jnp.asarray(g0)))
+    ad = float(jax.jit(jax.grad(loss))(jnp.asarray(g0)))
     fd = (float(loss(g0 + eps)) - float(loss(g0 - eps))) / (2 * eps)
     assert ad < 0  # gamma below the twin's 1.6: the loss falls towards it
     assert ad == pytest.approx(fd, rel=1e-5)
@@ -175,5 +176,5 @@ def test_a_fits_gradient_through_the_initial_state_matches_central_differences(t
     from jaxsph.scene import Scene
     monkeypatch.setattr(Scene, "initial_state", lambda self, params=None: self.state)
     held = problem.load(f)
-    ad_held = float(jax.grad(lambda g: held.loss_fn({"gamma": g})[0])(jnp.asarray(g0)))
+    ad_held = float(jax.jit(jax.grad(lambda g: held.loss_fn({"gamma": g})[0]))(jnp.asarray(g0)))
     assert abs(ad_held - ad) > 0.1 * abs(ad), (ad, ad_held)
