@@ -57,6 +57,9 @@ def test_forward_mode_gradient_equals_reverse_mode():
         assert float(g_w[n]) == pytest.approx(float(g_f[n]), rel=1e-14), n
 
 
+# slow (37 s: four gradient programs compiled for their memory analysis alone); the
+# memory against T is what benchmarks/gradients.py reports ('forward' scheme)
+@pytest.mark.slow
 def test_forward_mode_memory_does_not_grow_with_the_run():
     """XLA's compiled temp memory from T to 4T steps: reverse mode with per-step
     checkpoints stores every added step's carry; forward mode grows by less than 5% of

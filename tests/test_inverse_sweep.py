@@ -119,6 +119,10 @@ def test_an_overflowing_list_grows_and_the_frame_runs_again():
         assert r.summary[i] == pytest.approx(_simulation_ke(sc, alpha=a), rel=1e-10)
 
 
+# slow (37 s): 21 programs, one per growth; the default run keeps a sweep's growth
+# (test_an_overflowing_list_grows_and_the_frame_runs_again) and a run's stop at the ceiling
+# (stability/test_guards.py, the dense list)
+@pytest.mark.slow
 def test_a_collapsing_member_is_flagged_at_the_growth_ceiling():
     """The collapsing patch of the guard tests (c0 = 0.05) beside one that pressure
     holds (c0 = 0.3), to t = 0.6: the shared capacity grows to 4x the initial need (24)

@@ -339,7 +339,9 @@ def test_a_growing_neighbour_list_is_re_allocated_and_the_run_goes_on():
     assert sim.initial_occupancy == 24 and sim.stats.capacity <= 4 * 24
 
 
-@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+# the sparse list's ceiling is slow (22 s); its growth and overflow flags have default
+# tests of their own (tests/test_neighbours.py)
+@pytest.mark.parametrize("fmt", ["dense", pytest.param("sparse", marks=pytest.mark.slow)])
 def test_a_collapse_stops_at_the_neighbour_ceiling_naming_the_particles(fmt):
     """The patch left to collapse: the list may grow to 4x its initial need and no
     further, and the first block where a particle needs more stops the run, at t = 0.48
