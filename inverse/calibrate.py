@@ -6,7 +6,11 @@ unconstrained variables z (theta = T(z), :mod:`inverse.transforms`):
     z_{k+1} = z_k + optax_update(grad_z L(T(z_k))),
 
 with ``value_and_grad`` jit-compiled once (the parameters are traced, so nothing
-recompiles inside the loop).  Stop rule, checked in this order after each evaluation:
+recompiles inside the loop).  L-BFGS's line search evaluates the loss and gradient at
+each trial step; the loop takes its evaluation of the step it accepts rather than
+evaluating that point again, and a trial whose run trips a guard is a step too long
+(its loss +inf to the line search).  Stop rule, checked in this order after each
+evaluation:
 
 * a guard flag, or a non-finite loss or gradient (``'flags'``);
 * ``loss <= target`` (``'target'``);
@@ -153,7 +157,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     t0 = time.perf_counter()
     vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
     vg = vg.lower(z).compile()
-    upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, lambda z: objective(z)[0]))
+    upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, lambda z: _guarded(objective(z))))
     state = opt.init(z)
     compile_s = time.perf_counter() - t0
     # the update is compiled ahead of time, at its first use (a fit that stops at
@@ -167,8 +171,9 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     best = None
     prev = None
     init_loss = math.nan
+    reuse, ahead = None, None  # the line search's value and gradient at the new z
     for k in range(iterations + 1):
-        (loss, flags), g = vg(z)
+        (loss, flags), g = ahead if ahead is not None else vg(z)
         loss = float(loss)
         gnorm = float(_global_norm(g))
         theta = {n: float(v) for n, v in theta_of(z).items()}
@@ -211,6 +216,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
             compile_s += time.perf_counter() - t_c
             t1 += time.perf_counter() - t_c  # run_s: iterations only
         z, state = upd_c(g, state, z, loss)
+        ahead, reuse = _line_search_result(state, z, vg, reuse)
     if history:
         h = history[-1]
         show(h["iteration"], h["loss"], {n: h[n] for n in names}, h["grad_norm"], last=True)
@@ -226,6 +232,39 @@ def _flag_names(flags: int) -> str:
     """The guard flags' names (:data:`jaxsph.simulate.FLAGS`), or '0'."""
     from jaxsph.simulate import describe_flags
     return f"{flags} ({describe_flags(flags)})" if flags else "0"
+
+
+def _guarded(loss_and_flags):
+    """The loss a line search sees: +inf where a guard fired, so that a trial step that
+    breaks the run is too long (a finite loss from a broken state could be accepted)."""
+    loss, flags = loss_and_flags
+    return jnp.where(flags == 0, loss, jnp.inf)
+
+
+def _line_search_result(state, z, vg, reuse):
+    """((loss, flags), grad) at ``z`` as the line search left them in the optimiser's
+    state (optax.tree.get(state, 'value' / 'grad'), as optax.value_and_grad_from_state
+    reads them), or None where the loop must evaluate ``vg(z)`` itself; and whether to
+    go on reusing them.  L-BFGS evaluates the loss and gradient at the point it accepts,
+    so the loop's own evaluation there doubled the cost of an iteration.  The first time,
+    the state's values are checked against ``vg(z)`` (an optimiser whose chain changes
+    the step after its line search would leave values of another point); a non-finite
+    value (a guard fired: :func:`_guarded`) is evaluated again for its flags."""
+    if reuse is False:
+        return None, False
+    value, grad = optax.tree.get(state, "value"), optax.tree.get(state, "grad")
+    if value is None or grad is None:
+        return None, False
+    if reuse is None:  # check once
+        (loss, flags), g = vg(z)
+        same = (jax.tree_util.tree_structure(grad) == jax.tree_util.tree_structure(g)
+                and abs(float(value) - float(loss)) <= 1e-9 * abs(float(loss))
+                and float(_global_norm(jax.tree_util.tree_map(jnp.subtract, grad, g)))
+                <= 1e-6 * float(_global_norm(g)))
+        return ((loss, flags), g), bool(same)
+    if not math.isfinite(float(value)):
+        return None, True
+    return ((value, 0), grad), True
 
 
 def _apply(opt, g, state, z, value, value_fn):

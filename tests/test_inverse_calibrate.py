@@ -82,6 +82,57 @@ def test_loop_compiles_once_and_stops(name, lr):
     assert len(fit.history) == fit.iterations + 1
 
 
+def _counted_rosenbrock(calls):
+    """Rosenbrock's valley in (a, b), each execution of the loss counted (forward
+    evaluations: the loop's own and the line search's trials alike)."""
+    def loss_fn(th):
+        jax.debug.callback(lambda: calls.append(1))
+        a, b = th["a"], th["b"]
+        return (1.0 - a) ** 2 + 10.0 * (b - a ** 2) ** 2, jnp.uint8(0)
+    return loss_fn
+
+
+def test_lbfgs_takes_the_line_searchs_evaluation_of_the_point_it_accepts(monkeypatch):
+    """L-BFGS's line search evaluates the loss and gradient at the step it accepts; the
+    loop takes those instead of evaluating the same point again.  Against the loop that
+    evaluates every iterate itself: the same iterates, losses and gradient norms (to
+    round-off: two compiled programs), and one loss execution fewer per iteration after
+    the first (whose values are checked against the loop's own evaluation)."""
+    runs = {}
+    for name in ("reuse", "evaluate"):
+        if name == "evaluate":
+            monkeypatch.setattr(calibrate, "_line_search_result",
+                                lambda state, z, vg, reuse: (None, False))
+        calls = []
+        fit = calibrate.calibrate(_counted_rosenbrock(calls), {"a": -1.0, "b": 1.5},
+                                  opt=calibrate.optimizer("lbfgs", 1.0), iterations=12,
+                                  log=lambda m: None)
+        jax.effects_barrier()
+        runs[name] = (fit, len(calls))
+    (fr, nr), (fe, ne) = runs["reuse"], runs["evaluate"]
+    assert fr.iterations == fe.iterations == 12
+    assert fr.history[-1]["loss"] < 0.05 * fr.history[0]["loss"]  # down the valley
+    for a, b in zip(fr.history, fe.history):
+        for k in ("loss", "grad_norm", "a", "b"):
+            assert a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12), (a["iteration"], k)
+    assert ne - nr == fr.iterations - 1, (ne, nr)
+
+
+def test_a_line_search_trial_that_trips_a_guard_is_too_long():
+    """A trial step whose run raises a guard flag is a step too long for the line search
+    (its loss +inf), not a point to accept: the fit of (a - 2)^2 with a guard above
+    a = 1.8 goes on below 1.8 to its budget.  Before, the line search took the flagged
+    minimum a = 2 at its second step, and the fit stopped there ('flags', keeping a = 1)."""
+    def loss_fn(th):
+        a = th["a"]
+        return (a - 2.0) ** 2, (a > 1.8).astype(jnp.uint8)
+
+    fit = calibrate.calibrate(loss_fn, {"a": 0.0}, opt=calibrate.optimizer("lbfgs", 1.0),
+                              iterations=6, log=lambda m: None)
+    assert fit.reason == "budget", fit.reason
+    assert all(h["a"] <= 1.8 for h in fit.history)
+    assert fit.theta["a"] > 1.5 and fit.loss < 0.25
+
 def test_transforms_round_trip_and_respect_bounds():
     for t, vals in [(transforms.bounded(0.1, 3.0), [0.2, 1.0, 2.9]),
                     (transforms.positive(0.5), [0.6, 5.0]), (transforms.identity(), [-1.0, 2.0]),
