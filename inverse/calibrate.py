@@ -252,7 +252,10 @@ def _line_search_result(state, z, vg, reuse):
     value (a guard fired: :func:`_guarded`) is evaluated again for its flags."""
     if reuse is False:
         return None, False
-    value, grad = optax.tree.get(state, "value"), optax.tree.get(state, "grad")
+    try:
+        value, grad = optax.tree.get(state, "value"), optax.tree.get(state, "grad")
+    except KeyError:  # several 'value' leaves (two line searches in a chain): evaluate
+        return None, False
     if value is None or grad is None:
         return None, False
     if reuse is None:  # check once
