@@ -8,6 +8,7 @@
 Bad input gives one line ``jaxsph: error: FILE: key: message`` and exit status 2.
 SIGINT / SIGTERM stop the run once the frame in progress is written (a second signal
 stops at once); the file is closed with every completed frame, exit status 130 / 143.
+A signal ignored when the run starts (SIGINT for a script's background job) stays ignored.
 ``--resume FILE.h5`` continues from the file's last frame (its checkpoint, see
 :meth:`jaxsph.simulate.Simulation.checkpoint`) and appends to it.
 """
@@ -232,7 +233,10 @@ def stop_requests(signals=(signal.SIGINT, signal.SIGTERM)):
     """Within the block the first SIGINT or SIGTERM is recorded in the yielded list (the
     run stops once the frame in progress is written); a second one raises
     ``KeyboardInterrupt`` at once.  The previous handlers are restored on exit.  Outside
-    the main thread (where handlers cannot be installed) nothing is changed."""
+    the main thread (where handlers cannot be installed) nothing is changed.  A signal
+    ignored when the block starts stays ignored: a non-interactive shell starts its
+    background jobs (``jaxsph run ... &`` in a script) with SIGINT ignored, so that a
+    Ctrl-C meant for the script does not stop them."""
     got: list = []
 
     def handler(signum, frame):
@@ -243,7 +247,8 @@ def stop_requests(signals=(signal.SIGINT, signal.SIGTERM)):
     if threading.current_thread() is not threading.main_thread():
         yield got
         return
-    old = {sig: signal.signal(sig, handler) for sig in signals}
+    old = {sig: signal.signal(sig, handler) for sig in signals
+           if signal.getsignal(sig) is not signal.SIG_IGN}
     try:
         yield got
     finally:

@@ -3,6 +3,7 @@ round-off checks are meaningful; float32 paths are exercised by passing dtype
 'float32' explicitly."""
 import os
 import shutil
+import signal
 import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
@@ -28,6 +29,13 @@ jax.config.update("jax_enable_x64", True)
 # started yet (inverse.sweep.split_cpu), and a worker whose first JAX work was such a call
 # ran every later test on two devices, so a test's device set hung on the schedule.
 jax.devices()
+
+# Ctrl-C as in a terminal, however the run was started: a non-interactive shell starts a
+# background job (``python -m pytest &``, nohup in a script) with SIGINT ignored, which
+# every worker and subprocess then inherits, and jaxsph leaves an ignored SIGINT ignored
+# (jaxsph.cli.stop_requests): the tests that stop a run with SIGINT failed in such runs.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_xdist_auto_num_workers(config):

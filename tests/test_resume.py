@@ -79,6 +79,7 @@ def test_interrupted_run_resumes_bitwise(tmp_path, monkeypatch, capsys, uninterr
     the whole final carry equal the uninterrupted run's bit for bit."""
     scene, args = CASES[name]
     full, part = uninterrupted(name), str(tmp_path / "part.h5")
+    before = signal.getsignal(signal.SIGINT)  # conftest: default_int_handler, as in a shell
     with monkeypatch.context() as m:
         _interrupt_after(m, 2)  # the initial frame and one more
         rc = main(["run", scene, "--out", part, "--quiet", *args])
@@ -87,11 +88,31 @@ def test_interrupted_run_resumes_bitwise(tmp_path, monkeypatch, capsys, uninterr
     assert err[-1].startswith("jaxsph: stopped by SIGINT after step "), err
     assert f"2 frames kept in {part} (continue with --resume {part})" in err[-1]
     assert len(output.read(part)["time"]) == 2
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, (  # restored
-        signal.getsignal(signal.SIGINT))
+    assert signal.getsignal(signal.SIGINT) is before, signal.getsignal(signal.SIGINT)
     assert main(["run", scene, "--resume", part, "--quiet", *args]) == 0, capsys.readouterr()
     _assert_bitwise(_final(full), _final(part))
 
+
+
+def test_an_ignored_sigint_stays_ignored(tmp_path, monkeypatch, capsys, uninterrupted):
+    """A run started with SIGINT ignored (a background job of a script, ``jaxsph run ...
+    &``: the shell ignores SIGINT for it, so that a Ctrl-C meant for the script does not
+    reach it) leaves it ignored: a SIGINT after the second frame does not stop it, every
+    frame equals the uninterrupted run's, and SIGINT is still ignored after it.  Before,
+    the run installed its stop handler anyway (and the interrupted-run test above failed
+    whenever the suite itself was started in the background: its workers inherit the
+    ignored SIGINT)."""
+    path = str(tmp_path / "bg.h5")
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with monkeypatch.context() as m:
+            _interrupt_after(m, 2)
+            rc = main(["run", SOD, "--out", path, "--quiet", *SOD_ARGS])
+        assert rc == 0, capsys.readouterr().err
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, old)
+    _assert_bitwise(_final(uninterrupted("sod_1d")), _final(path))
 
 @pytest.mark.slow
 def test_resume_extends_a_finished_run_bitwise(tmp_path, uninterrupted):
