@@ -119,7 +119,6 @@ def test_lbfgs_takes_the_line_searchs_evaluation_of_the_point_it_accepts(monkeyp
     assert ne - nr == fr.iterations - 1, (ne, nr)
 
 
-
 def test_a_chain_with_two_line_searches_evaluates_its_iterates_itself():
     """Two 'value' leaves in the optimiser state (optax.tree.get raises KeyError): the
     loop does not guess which is the iterate's, it evaluates the loss itself."""
@@ -127,6 +126,7 @@ def test_a_chain_with_two_line_searches_evaluates_its_iterates_itself():
     fit = calibrate.calibrate(lambda th: ((th["a"] - 2.0) ** 2, jnp.uint8(0)), {"a": 0.0},
                               opt=opt, iterations=5, target=1e-20, log=lambda m: None)
     assert fit.reason == "target" and fit.theta["a"] == pytest.approx(2.0, abs=1e-9)
+
 
 def test_a_line_search_trial_that_trips_a_guard_is_too_long():
     """A trial step whose run raises a guard flag is a step too long for the line search

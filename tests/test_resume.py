@@ -93,7 +93,6 @@ def test_interrupted_run_resumes_bitwise(tmp_path, monkeypatch, capsys, uninterr
     _assert_bitwise(_final(full), _final(part))
 
 
-
 def test_an_ignored_sigint_stays_ignored(tmp_path, monkeypatch, capsys, uninterrupted):
     """A run started with SIGINT ignored (a background job of a script, ``jaxsph run ...
     &``: the shell ignores SIGINT for it, so that a Ctrl-C meant for the script does not
@@ -113,6 +112,7 @@ def test_an_ignored_sigint_stays_ignored(tmp_path, monkeypatch, capsys, uninterr
     finally:
         signal.signal(signal.SIGINT, old)
     _assert_bitwise(_final(uninterrupted("sod_1d")), _final(path))
+
 
 @pytest.mark.slow
 def test_resume_extends_a_finished_run_bitwise(tmp_path, uninterrupted):
