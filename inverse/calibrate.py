@@ -29,7 +29,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,17 +38,64 @@ import optax
 from .forward import MODES, forward_mode
 from .transforms import Transform, identity
 
-__all__ = ["Fit", "StartError", "calibrate", "report", "OPTIMIZERS", "optimizer"]
+__all__ = ["Fit", "StartError", "calibrate", "report", "OPTIMIZERS", "optimizer", "lbfgs",
+           "unit_first_step"]
+
+#: sqrt of the sum of squares over a pytree (optax.tree.norm; global_norm before 0.2.5)
+_global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+
+
+class _FirstStepState(NamedTuple):
+    count: jax.Array
+
+
+def unit_first_step() -> optax.GradientTransformation:
+    """d_0 -> d_0 / |d_0| at the first update, identity after it.
+
+    Placed after ``optax.scale_by_lbfgs``: with no curvature pairs yet, optax's first
+    L-BFGS direction is min(1, 1/|g|) g, which for |g| << 1 is a step of length |g|,
+    and the zoom line search then doubles it trial by trial (about ten trials, each a
+    whole run and its gradient, at |g| = 1.7e-4 on the Sod twin).  A first step of unit
+    length in the fitted variables z is L-BFGS-B's choice (stp = 1/|d| at the first
+    iteration; Byrd, Lu, Nocedal & Zhu 1995, as in scipy); from the second iteration
+    on, the curvature pairs scale the step."""
+    def init(params):
+        del params
+        return _FirstStepState(count=jnp.zeros([], jnp.int32))
+
+    def update(updates, state, params=None):
+        del params
+        norm = _global_norm(updates)
+        first = (state.count == 0) & (norm > 0)
+        scale = jnp.where(first, 1.0 / jnp.where(first, norm, 1.0), 1.0)
+        updates = jax.tree_util.tree_map(lambda u: (u * scale).astype(u.dtype), updates)
+        return updates, _FirstStepState(count=state.count + 1)
+
+    return optax.GradientTransformation(init, update)
+
+
+def lbfgs(learning_rate: float = 1.0, memory_size: int = 10,
+          max_linesearch_steps: int = 20) -> optax.GradientTransformationExtraArgs:
+    """optax's L-BFGS (``optax.lbfgs``: its preconditioner, a step of -learning_rate
+    times it, its zoom line search) with a first step of unit length in z
+    (:func:`unit_first_step`).  Loss-and-gradient evaluations to the stop, against
+    ``optax.lbfgs()`` (measured 12-20): the Sod twin at 1/10 resolution, alpha and beta
+    from 1 and 2, 25 -> 14 to t = 0.03 (13 -> 8 iterations) and 28 -> 12 to t = 0.01;
+    the Riemann fit at that size 33 -> 21 (the same fitted values);
+    cases/calibrate_tg_initial_velocity.toml 9 -> 7."""
+    return optax.chain(
+        optax.scale_by_lbfgs(memory_size=memory_size),
+        unit_first_step(),
+        optax.scale_by_learning_rate(learning_rate),
+        optax.scale_by_zoom_linesearch(max_linesearch_steps=max_linesearch_steps,
+                                       initial_guess_strategy="one"))
+
 
 #: optax optimisers by name: (learning_rate) -> GradientTransformation
 OPTIMIZERS = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw,
               "rmsprop": optax.rmsprop, "adabelief": optax.adabelief,
-              # L-BFGS with optax's zoom line search (learning_rate scales the first step)
-              "lbfgs": lambda lr: optax.lbfgs(learning_rate=None if lr == 1.0 else lr)}
-
-
-#: sqrt of the sum of squares over a pytree (optax.tree.norm; global_norm before 0.2.5)
-_global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
+              # L-BFGS with the zoom line search, a unit first step times learning_rate
+              "lbfgs": lbfgs}
 
 
 def optimizer(name: str, learning_rate: float):

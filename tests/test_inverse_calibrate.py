@@ -119,6 +119,52 @@ def test_lbfgs_takes_the_line_searchs_evaluation_of_the_point_it_accepts(monkeyp
     assert ne - nr == fr.iterations - 1, (ne, nr)
 
 
+def test_lbfgs_first_step_has_unit_length():
+    """unit_first_step scales the first update to length 1 and leaves later ones alone;
+    in lbfgs(lr), the first trial step the line search gets is -lr g / |g|."""
+    t = calibrate.unit_first_step()
+    g = {"a": jnp.asarray(3e-4), "b": jnp.asarray(-4e-4)}
+    state = t.init(g)
+    u, state = t.update(g, state)
+    assert float(u["a"]) == pytest.approx(0.6) and float(u["b"]) == pytest.approx(-0.8)
+    u, state = t.update(g, state)
+    assert float(u["a"]) == 3e-4 and float(u["b"]) == -4e-4
+    seen = []
+
+    def value_fn(z):
+        jax.debug.callback(lambda a, b: seen.append((float(a), float(b))), z["a"], z["b"])
+        return jnp.sum(jnp.stack([v for v in z.values()]) ** 2)
+
+    z = {"a": jnp.asarray(0.0), "b": jnp.asarray(0.0)}
+    opt = calibrate.lbfgs(0.5)
+    opt.update(g, opt.init(z), z, value=jnp.asarray(0.0), grad=g, value_fn=value_fn)
+    jax.effects_barrier()
+    assert seen[0] == pytest.approx((-0.3, 0.4))
+
+
+def test_a_fit_with_a_small_gradient_does_not_double_its_first_step():
+    """L = 1e-4 ((a - 2)^2 + (b - 1)^2) from (0, 0), |g| = 4.5e-4: optax's first L-BFGS
+    step is g itself (min(1, 1/|g|) g), and its line search doubles it about ten times
+    before the curvature condition holds, a loss and gradient each time (each a whole
+    run in a real fit).  A unit first step is accepted at its first trial."""
+    def loss_for(calls):
+        def loss_fn(th):
+            jax.debug.callback(lambda: calls.append(1))
+            return 1e-4 * ((th["a"] - 2.0) ** 2 + (th["b"] - 1.0) ** 2), jnp.uint8(0)
+        return loss_fn
+
+    counts = {}
+    for name, opt in (("optax", optax.lbfgs()), ("jaxsph", calibrate.optimizer("lbfgs", 1.0))):
+        calls = []
+        fit = calibrate.calibrate(loss_for(calls), {"a": 0.0, "b": 0.0}, opt=opt,
+                                  iterations=1, log=lambda m: None)
+        jax.effects_barrier()
+        counts[name] = len(calls)  # the first evaluation, the trials, the reuse check
+        assert fit.history[-1]["loss"] < fit.history[0]["loss"]
+    assert counts["jaxsph"] == 3, counts
+    assert counts["optax"] >= 8, counts
+
+
 def test_a_chain_with_two_line_searches_evaluates_its_iterates_itself():
     """Two 'value' leaves in the optimiser state (optax.tree.get raises KeyError): the
     loop does not guess which is the iterate's, it evaluates the loss itself."""
