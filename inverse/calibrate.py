@@ -7,9 +7,11 @@ unconstrained variables z (theta = T(z), :mod:`inverse.transforms`):
 
 with ``value_and_grad`` jit-compiled once (the parameters are traced, so nothing
 recompiles inside the loop).  L-BFGS's line search evaluates the loss and gradient at
-each trial step; the loop takes its evaluation of the step it accepts rather than
-evaluating that point again, and a trial whose run trips a guard is a step too long
-(its loss +inf to the line search).  Stop rule, checked in this order after each
+each trial step by calling that compiled program from the update (the update program
+holds no simulation of its own); the loop takes its evaluation of the step it accepts
+rather than evaluating that point again, and a trial whose run trips a guard is a step
+too long (its loss +inf to the line search).  L-BFGS's first step has unit length in z
+(:func:`lbfgs`).  Stop rule, checked in this order after each
 evaluation:
 
 * a guard flag, or a non-finite loss or gradient (``'flags'``);
@@ -33,6 +35,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from .forward import MODES, forward_mode
@@ -204,7 +207,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     t0 = time.perf_counter()
     vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
     vg = vg.lower(z).compile()
-    upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, lambda z: _guarded(objective(z))))
+    upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, _on_host(vg)))
     state = opt.init(z)
     compile_s = time.perf_counter() - t0
     # the update is compiled ahead of time, at its first use (a fit that stops at
@@ -281,11 +284,46 @@ def _flag_names(flags: int) -> str:
     return f"{flags} ({describe_flags(flags)})" if flags else "0"
 
 
-def _guarded(loss_and_flags):
-    """The loss a line search sees: +inf where a guard fired, so that a trial step that
-    breaks the run is too long (a finite loss from a broken state could be accepted)."""
-    loss, flags = loss_and_flags
-    return jnp.where(flags == 0, loss, jnp.inf)
+def _on_host(vg):
+    """The line search's ``value_fn``: z -> the loss, with its gradient as the jvp rule
+    (d L = grad . dz), both from one call of the compiled ``vg`` through
+    ``jax.pure_callback``; +inf (gradient 0) where a guard fired, so that a trial step
+    that breaks the run is too long (a finite loss from a broken state could be
+    accepted).
+
+    The update program thus holds no simulation.  Traced into it, the loss and its
+    gradient were compiled once more for each branch of the zoom line search's
+    ``lax.cond`` (6 to 7 s of the small Sod twin's 15 s update compile), and each trial
+    ran that copy rather than ``vg``.  The trials are the same points, evaluated by the
+    same compiled program as the loop's own evaluations."""
+    (loss_aval, _), grad_aval = vg.out_info
+
+    def host(z):
+        (loss, flags), g = vg(z)
+        ok = int(flags) == 0
+        return (np.asarray(loss if ok else np.inf, loss_aval.dtype),
+                jax.tree_util.tree_map(lambda a, t: np.asarray(a if ok else 0.0, t.dtype),
+                                       g, grad_aval))
+
+    def call(z):
+        out = (jax.ShapeDtypeStruct((), loss_aval.dtype),
+               jax.tree_util.tree_map(lambda t: jax.ShapeDtypeStruct(t.shape, t.dtype),
+                                      grad_aval))
+        return jax.pure_callback(host, out, z)
+
+    @jax.custom_jvp
+    def value_fn(z):
+        return call(z)[0]
+
+    @value_fn.defjvp
+    def _jvp(primals, tangents):
+        (z,), (dz,) = primals, tangents
+        loss, g = call(z)
+        slope = sum(jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g),
+                                                   jax.tree_util.tree_leaves(dz)))
+        return loss, jnp.asarray(slope, loss.dtype)
+
+    return value_fn
 
 
 def _line_search_result(state, z, vg, reuse):
@@ -296,7 +334,7 @@ def _line_search_result(state, z, vg, reuse):
     so the loop's own evaluation there doubled the cost of an iteration.  The first time,
     the state's values are checked against ``vg(z)`` (an optimiser whose chain changes
     the step after its line search would leave values of another point); a non-finite
-    value (a guard fired: :func:`_guarded`) is evaluated again for its flags."""
+    value (a guard fired: :func:`_on_host`) is evaluated again for its flags."""
     if reuse is False:
         return None, False
     try:

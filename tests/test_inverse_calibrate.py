@@ -165,6 +165,29 @@ def test_a_fit_with_a_small_gradient_does_not_double_its_first_step():
     assert counts["optax"] >= 8, counts
 
 
+def test_the_line_search_runs_the_compiled_loss_and_traces_it_once():
+    """L-BFGS's update program calls the compiled value-and-grad for its trials
+    (calibrate._on_host) instead of holding a traced copy of the loss: the loss is traced
+    once in the whole fit (before, twice more, once per branch of the zoom line search's
+    lax.cond, and a real loss is a whole simulation: 44 -> 18 s of compilation for the
+    small Sod twin), and the fit takes the same iterates as a loop that evaluates every
+    iterate itself."""
+    traced = []
+
+    def loss_fn(th):
+        traced.append(1)
+        a, b = th["a"], th["b"]
+        return (1.0 - a) ** 2 + 10.0 * (b - a ** 2) ** 2, jnp.uint8(0)
+
+    fit = calibrate.calibrate(loss_fn, {"a": -1.0, "b": 1.5},
+                              opt=calibrate.optimizer("lbfgs", 1.0), iterations=30,
+                              target=1e-12, log=lambda m: None)
+    assert len(traced) == 1, len(traced)
+    assert fit.reason == "target"
+    assert fit.theta["a"] == pytest.approx(1.0, abs=1e-5)
+    assert fit.theta["b"] == pytest.approx(1.0, abs=1e-5)
+
+
 def test_a_chain_with_two_line_searches_evaluates_its_iterates_itself():
     """Two 'value' leaves in the optimiser state (optax.tree.get raises KeyError): the
     loop does not guess which is the iterate's, it evaluates the loss itself."""
