@@ -293,8 +293,8 @@ def _on_host(vg):
 
     The update program thus holds no simulation.  Traced into it, the loss and its
     gradient were compiled once more for each branch of the zoom line search's
-    ``lax.cond`` (6 to 7 s of the small Sod twin's 15 s update compile), and each trial
-    ran that copy rather than ``vg``.  The trials are the same points, evaluated by the
+    ``lax.cond`` (the small Sod twin's compiles, t = 0.03: 44 s, now 18 s), and each
+    trial ran that copy rather than ``vg``.  The trials are the same points, evaluated by the
     same compiled program as the loop's own evaluations."""
     (loss_aval, _), grad_aval = vg.out_info
 
@@ -302,8 +302,8 @@ def _on_host(vg):
         (loss, flags), g = vg(z)
         ok = int(flags) == 0
         return (np.asarray(loss if ok else np.inf, loss_aval.dtype),
-                jax.tree_util.tree_map(lambda a, t: np.asarray(a if ok else 0.0, t.dtype),
-                                       g, grad_aval))
+                jax.tree_util.tree_map(lambda a, t: np.asarray(a, t.dtype) if ok
+                                       else np.zeros(t.shape, t.dtype), g, grad_aval))
 
     def call(z):
         out = (jax.ShapeDtypeStruct((), loss_aval.dtype),
