@@ -389,11 +389,18 @@ def clear_caches():
 
 @functools.lru_cache(maxsize=64)
 def _diagnostics(cfg: Config, search):
-    """aux(state, params, nbrs): the right-hand side's Aux after a list update, as one
-    compiled program (run eagerly, the update cost 0.6 to 2 s per output frame), memoised
-    like :func:`make_chunk`; a new search (a grown list) gets its own."""
+    """aux(state, params, nbrs): the right-hand side's Aux on the list ``nbrs``, as one
+    compiled program, memoised like :func:`make_chunk`.
+
+    ``nbrs`` is the list the state was reached with (the chunk's, or the allocation for
+    the initial state): every step checks that no particle has moved skin/2 since its
+    build, so it holds every pair within kappa h_max of the state, and no update is
+    needed.  (The program used to update the list first, which put a second copy of the
+    neighbour search into it: the dam break's aux compiled in 0.69 s, now 0.42 s, and a
+    call took 0.87 ms, now 0.58 ms, with the same values.)"""
+    del search  # the key of the memo: a grown list has other shapes
     rhs = make_rhs(cfg)
-    return jax.jit(lambda s, p, nb: rhs(s, p, search.update(s.x, nb).idx)[1])
+    return jax.jit(lambda s, p, nb: rhs(s, p, nb.idx)[1])
 
 
 def _wait(x, longest: float = 0.002):

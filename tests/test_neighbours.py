@@ -195,3 +195,37 @@ def test_dense_allocate_is_jax_mds_allocate(dim, periodic, x64, h, mult):
     with neighbours.quiet():
         a, b = ours.update(moved), search.fns.update(moved, ref)
     np.testing.assert_array_equal(np.asarray(a.idx), np.asarray(b.idx))
+
+
+def test_the_list_a_frame_ends_with_gives_the_output_fields_of_a_fresh_build():
+    """Simulation.aux (the density and pressure written with each frame) sums over the
+    list the frame ended with, not a new one: the per-step skin check keeps that list
+    complete for the state.  On the dam break at t = 0.06 (6 frames, the collapse under
+    way) it gives a fresh build's density and pressure to float32 round-off, while the
+    initial list, stale by then, is off by far more (the comparison can fail)."""
+    import os
+
+    from jaxsph import scene
+    from jaxsph.rhs import make_rhs
+    from jaxsph.simulate import Simulation
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sc = scene.load(os.path.join(root, "cases", "dam_break_2d.toml"), [], t_end=0.06)
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    stale = sim.nbrs
+    state = sim.run()
+    assert sim.stats.steps >= 3 * sim.cfg.rebuild_every
+    rhs = make_rhs(sim.cfg)
+    fresh = neighbours.with_capacity(sim.search.allocate(state.x), sim.nbrs.idx.shape[-1],
+                                     state.n)
+    assert not bool(fresh.did_buffer_overflow)
+    got, want = sim.aux(state), rhs(state, sim.params, fresh.idx)[1]
+    # float32 round-off: rho to 1e-5 of rho0, p to 1e-5 of rho0 c0^2 (the EOS's own
+    # scale; Tait's dp/drho = c0^2 (rho/rho0)^6 amplifies the density's last bits)
+    rho0, c0 = float(sim.params.rho0), float(sim.params.c0)
+    for name, scale in (("rho", rho0), ("p", rho0 * c0 ** 2)):
+        g, w = np.asarray(getattr(got, name)), np.asarray(getattr(want, name))
+        assert np.max(np.abs(g - w)) <= 1e-5 * scale, name
+    off = np.asarray(rhs(state, sim.params, stale.idx)[1].rho)
+    assert np.max(np.abs(off - np.asarray(want.rho))) > 1e-3 * rho0
