@@ -6,7 +6,15 @@ import shutil
 import signal
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+# LLVM's -O1 for XLA's CPU code (the default is -O3).  About half of this suite's time is
+# XLA compiling programs it then runs for a few steps: the whole default run went from
+# 652 to 598 s (user CPU 1,222 -> 1,118 s; one run each, back to back, 2-core machine;
+# the initial-state gradient test 26.3 -> 21.5 s; a float64 Sod-tube gradient program
+# compiled in 5.4 and 6.3 s -> 4.9 and 4.9 s, and ran no slower).  IEEE semantics are the same at both
+# levels (no fast-math either way), so every tolerance holds as it is; users' runs keep
+# XLA's default.  An XLA_FLAGS already set is used as it is.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true "
+                                   "--xla_backend_optimization_level=1")
 
 # One XLA compilation cache for this test run, shared by the xdist workers and every
 # subprocess they start (CLI runs, notebook kernels): many tests compile the same

@@ -1,5 +1,6 @@
 """Shared builders for tests: small states and configurations."""
 import numpy as np
+import jax
 import jax.numpy as jnp
 
 from jaxsph.state import Config, Params, State
@@ -24,6 +25,15 @@ def cfg_for(dim=2, lo=-1.0, hi=2.0, h=0.4, **kw):
                 dx=h / 1.3, h_max=h, skin=0.0, dtype="float64")
     base.update(kw)
     return Config(**base)
+
+
+def jit_rhs(cfg):
+    """``make_rhs(cfg)`` as one compiled program.  Called eagerly, the right-hand side
+    runs op by op, which on a scene-sized state costs more than compiling it once (the
+    dam break's output-field test: 10.8 -> 7.8 s); on the few-particle clouds of
+    test_terms the eager ops, cached across tests, cost about the same."""
+    from jaxsph.rhs import make_rhs
+    return jax.jit(make_rhs(cfg))
 
 
 def neighbour_idx(state, cfg):

@@ -205,8 +205,8 @@ def test_the_list_a_frame_ends_with_gives_the_output_fields_of_a_fresh_build():
     initial list, stale by then, is off by far more (the comparison can fail)."""
     import os
 
+    from helpers import jit_rhs
     from jaxsph import scene
-    from jaxsph.rhs import make_rhs
     from jaxsph.simulate import Simulation
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -216,7 +216,7 @@ def test_the_list_a_frame_ends_with_gives_the_output_fields_of_a_fresh_build():
     stale = sim.nbrs
     state = sim.run()
     assert sim.stats.steps >= 3 * sim.cfg.rebuild_every
-    rhs = make_rhs(sim.cfg)
+    rhs = jit_rhs(sim.cfg)
     fresh = neighbours.with_capacity(sim.search.allocate(state.x), sim.nbrs.idx.shape[-1],
                                      state.n)
     assert not bool(fresh.did_buffer_overflow)
