@@ -4,7 +4,9 @@
 
 Each (root, case) runs in a fresh process, as ``jaxsph run`` does: import jaxsph, load
 the scene file (which evaluates the time-step limits on the initial state), build the
-Simulation (the neighbour list and the compiled chunk), then run one output frame.
+Simulation (the neighbour list and the compiled chunk), then run one output frame with a
+writer (which takes the output fields of the initial state and of the frame, as
+``jaxsph run``'s does; the file itself is not written).
 Most of it is XLA compilation, which is why it is measured apart from the throughput
 (benchmarks/throughput.py).  ``--root`` names checkouts to compare (default: this
 one); rows from several roots in one run are the comparison to trust (these machines
@@ -38,7 +40,7 @@ t2 = time.perf_counter()
 sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=1,
                  steps_per_frame=sc.steps_per_frame, log=lambda m: None, check_dt=sc.check_dt)
 t3 = time.perf_counter()
-s = sim.run()
+s = sim.run(writer=lambda *a: None)  # a writer, as jaxsph run has: output fields per frame
 jax.block_until_ready(s.x)
 t4 = time.perf_counter()
 print(json.dumps({"import": t1 - t0, "load": t2 - t1, "build": t3 - t2, "frame": t4 - t3,

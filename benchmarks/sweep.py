@@ -69,7 +69,8 @@ def measure(case, extra, members, t_end, repeat=3):
     from jaxsph.simulate import Simulation
     sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
                      steps_per_frame=sc.steps_per_frame, log=lambda m: None)
-    init = jax.jit(sim._init_fn)
+    from jaxsph.simulate import initial_carry
+    init = lambda st, p, idx: initial_carry(sim.cfg, st, p, idx)  # noqa: E731
     nbrs0 = sim.nbrs
     dtype = getattr(sc.params, name).dtype
     t_seq = np.inf

@@ -103,11 +103,10 @@ def final_state(traj: Trajectory):
 def count_rebuilds(model: Model, state, params) -> int:
     """How many times jax-md rebuilt the list over the model's run (a forward
     diagnostic, block by block: a rebuild moves the list's reference positions)."""
-    init, _, _ = simulate.make_step(model.cfg)
     chunk = jax.jit(simulate.make_chunk(model.cfg, model.search, 1))
     with neighbours.quiet():
         nb = model.search.update(state.x, model.nbrs)
-        carry = jax.jit(init)(state, params, nb.idx)
+        carry = simulate.initial_carry(model.cfg, state, params, nb.idx)
         count = 0
         for b in range(model.n_steps // model.cfg.rebuild_every):
             ref = nb.reference_position

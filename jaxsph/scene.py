@@ -1089,7 +1089,7 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     import jax.numpy as jnp
 
     from . import eos as eos_mod, neighbours, timestep
-    from .simulate import make_step, plan_steps
+    from .simulate import initial_carry, plan_steps
     from .state import Config, Params, State
 
     f = jnp.float64 if dtype == "float64" else jnp.float32
@@ -1171,7 +1171,7 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     # the list and the first carry as the Simulation makes them: one program for both
     nbrs = neighbours.allocate_with_room(search, state.x)
     with neighbours.quiet():
-        carry0 = jax.jit(make_step(cfg)[0])(state, params, nbrs.idx)
+        carry0 = initial_carry(cfg, state, params, nbrs.idx)
     rates, aux = carry0.rates, carry0.aux
     limits = timestep.limits(state, params, rates, aux, cfg)
     dt_lim = min(limits.values())

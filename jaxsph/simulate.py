@@ -40,6 +40,7 @@ from .rhs import make_rhs
 from .state import Config, Params, State
 
 __all__ = ["CHECKPOINTS", "FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
+           "rhs_program", "initial_carry",
            "Simulation", "describe_flags", "clear_caches"]
 
 OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING, RHO_RANGE, NEGATIVE_U, LEFT_DOMAIN = (
@@ -383,24 +384,41 @@ def clear_caches():
     :func:`jaxsph.rhs.make_rhs`, :func:`jaxsph.neighbours.make`), so that JAX can free
     their compiled code; the next run of each configuration compiles again.  Results do
     not depend on it: every memoised builder is a pure function of its arguments."""
-    for f in (make_chunk, _make_step, _diagnostics, make_rhs, neighbours._make):
+    for f in (make_chunk, _make_step, rhs_program, make_rhs, neighbours._make):
         f.cache_clear()
 
 
 @functools.lru_cache(maxsize=64)
-def _diagnostics(cfg: Config, search):
-    """aux(state, params, nbrs): the right-hand side's Aux on the list ``nbrs``, as one
-    compiled program, memoised like :func:`make_chunk`.
+def rhs_program(cfg: Config):
+    """rhs(state, params, idx) -> (Rates, Aux) of :func:`make_step`, as one jitted
+    function, memoised like :func:`make_chunk`.
 
-    ``nbrs`` is the list the state was reached with (the chunk's, or the allocation for
-    the initial state): every step checks that no particle has moved skin/2 since its
-    build, so it holds every pair within kappa h_max of the state, and no update is
-    needed.  (The program used to update the list first, which put a second copy of the
-    neighbour search into it: the dam break's aux compiled in 0.69 s, now 0.42 s, and a
-    call took 0.87 ms, now 0.58 ms, with the same values.)"""
-    del search  # the key of the memo: a grown list has other shapes
-    rhs = make_rhs(cfg)
-    return jax.jit(lambda s, p, nb: rhs(s, p, nb.idx)[1])
+    It serves a run's first carry (:func:`initial_carry`: the scene loader's time-step
+    limits and the Simulation's start) and the output fields of every frame
+    (:meth:`Simulation.aux`), so a configuration compiles one right-hand side outside its
+    chunk, not two (the dam break: the first carry's program 0.44 s and the output
+    fields' 0.25 s, now one program).  For the output fields the list is the one the
+    state was reached with (the chunk's, or the allocation for the initial state): every
+    step checks that no particle has moved skin/2 since its build, so it holds every pair
+    within kappa h_max of the state, and no update is needed."""
+    return jax.jit(make_step(cfg)[2])
+
+
+def initial_carry(cfg: Config, state: State, params: Params, idx):
+    """The carry a run starts from, ``make_step(cfg)[0](state, params, idx)``, from the
+    compiled :func:`rhs_program` (an integrator's ``init`` evaluates the right-hand side
+    once, at ``state``, and arranges its output without arithmetic)."""
+    out = rhs_program(cfg)(state, params, idx)
+    seen = []
+
+    def f(s):
+        if s is not state or seen:
+            raise RuntimeError("an integrator's init evaluated the right-hand side at "
+                               "another state; use make_step(cfg)[0] under jit")
+        seen.append(s)
+        return out
+
+    return integrators.get(cfg).init(state, f)
 
 
 def _wait(x, longest: float = 0.002):
@@ -477,7 +495,6 @@ class Simulation:
         self.search = neighbours.make(cfg, capacity_multiplier=self._cap_mult)
         self.stats = RunStats()
         self.step0, self.t0 = step0, t0
-        self._init_fn, _, _ = make_step(cfg)
         n = state.n
         if resume is None:
             nb = self.search.allocate(state.x)
@@ -498,7 +515,7 @@ class Simulation:
                                   max(1, neighbours.occupancy(self.nbrs, n)))
         self._frame_reallocs = 0  # re-allocations of the frame in progress
         with neighbours.quiet():
-            self.carry = jax.jit(self._init_fn)(state, params, self.nbrs.idx)
+            self.carry = initial_carry(cfg, state, params, self.nbrs.idx)
         if resume is not None:
             self.carry = carry_from_arrays(self.carry, resume["carry"])
         self._compile()
@@ -540,7 +557,7 @@ class Simulation:
     def aux(self, state):
         """Density (re-summed at the current positions), pressure, h for output."""
         with neighbours.quiet():
-            return _diagnostics(self.cfg, self.search)(state, self.params, self.nbrs)
+            return rhs_program(self.cfg)(state, self.params, self.nbrs.idx)[1]
 
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
