@@ -6,7 +6,8 @@ unconstrained variables z (theta = T(z), :mod:`inverse.transforms`):
     z_{k+1} = z_k + optax_update(grad_z L(T(z_k))),
 
 with ``value_and_grad`` jit-compiled once (the parameters are traced, so nothing
-recompiles inside the loop).  L-BFGS's line search evaluates the loss and gradient at
+recompiles inside the loop; a later fit of the same loss function with the same
+transforms reuses it, :func:`_objective`).  L-BFGS's line search evaluates the loss and gradient at
 each trial step by calling that compiled program from the update (the update program
 holds no simulation of its own); the loop takes its evaluation of the step it accepts
 rather than evaluating that point again, and a trial whose run trips a guard is a step
@@ -27,6 +28,7 @@ holds (iteration, loss, theta, |grad|) per iteration; :func:`report` formats the
 """
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import time
@@ -42,7 +44,7 @@ from .forward import MODES, forward_mode
 from .transforms import Transform, identity
 
 __all__ = ["Fit", "StartError", "calibrate", "report", "OPTIMIZERS", "optimizer", "lbfgs",
-           "unit_first_step"]
+           "unit_first_step", "clear_caches"]
 
 #: sqrt of the sum of squares over a pytree (optax.tree.norm; global_norm before 0.2.5)
 _global_norm = getattr(getattr(optax, "tree", None), "norm", None) or optax.global_norm
@@ -180,7 +182,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     if gradient not in MODES:
         raise ValueError(f"gradient={gradient!r}; choose one of {MODES}")
     names = list(theta0)
-    tr = {n: (transforms or {}).get(n) or identity() for n in names}
+    tr = {n: (transforms or {}).get(n) or _IDENTITY for n in names}
     dtype = jnp.result_type(float)
     z = {n: tr[n].inverse(jnp.asarray(theta0[n], dtype)) for n in names}
     for n in names:  # a start next to a bound: d theta/dz ~ 0 (float32: z = +-inf)
@@ -197,16 +199,16 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     def theta_of(z):
         return {n: tr[n].forward(z[n]) for n in names}
 
-    def objective(z):
-        loss, flags = loss_fn(theta_of(z))
-        return loss, flags
-
-    if gradient == "forward":  # grad (and L-BFGS's line search) by jvp, see forward.py
-        objective = forward_mode(objective)
-
     t0 = time.perf_counter()
-    vg = jax.jit(jax.value_and_grad(objective, has_aux=True))
-    vg = vg.lower(z).compile()
+    key = (loss_fn, tuple(names), tuple(tr[n] for n in names), gradient,
+           tuple((jnp.shape(z[n]), jnp.result_type(z[n]).name,
+                  bool(getattr(z[n], "weak_type", False))) for n in names))
+    try:
+        hash(key)
+    except TypeError:  # an unhashable loss_fn (or transform): compiled for this fit only
+        vg = _objective.__wrapped__(*key)
+    else:
+        vg = _objective(*key)
     upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, _on_host(vg)))
     state = opt.init(z)
     compile_s = time.perf_counter() - t0
@@ -276,6 +278,37 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     return Fit(theta=theta, loss=loss, iterations=k, reason=reason, initial_loss=init_loss,
                history=history, compile_s=compile_s, run_s=time.perf_counter() - t1,
                best_iteration=k_best, gradient=gradient)
+
+
+_IDENTITY = identity()  # one object, so that fits without a transform share a key
+
+
+@functools.lru_cache(maxsize=8)
+def _objective(loss_fn, names, transforms, gradient, avals):
+    """jit(value_and_grad(L(T(z))), has_aux) compiled for z of the given (shape, dtype)s,
+    memoised on its arguments: fits of the same loss with the same transforms (another
+    optimiser, learning rate or budget, notebook 06's L-BFGS then Adam) compile the run
+    and its gradient once.  The 8 latest are held (with their loss functions and what
+    those hold: the model, the reference data); :func:`clear_caches` forgets them."""
+    tr = dict(zip(names, transforms))
+
+    def objective(z):
+        loss, flags = loss_fn({n: tr[n].forward(z[n]) for n in names})
+        return loss, flags
+
+    if gradient == "forward":  # grad (and L-BFGS's line search) by jvp, see forward.py
+        objective = forward_mode(objective)
+    z = {n: jax.ShapeDtypeStruct(shape, dt, weak_type=weak)
+         for n, (shape, dt, weak) in zip(names, avals)}
+    return jax.jit(jax.value_and_grad(objective, has_aux=True)).lower(z).compile()
+
+
+def clear_caches():
+    """Forget the compiled objectives of earlier fits (:func:`_objective`) and jaxsph's
+    memoised programs (:func:`jaxsph.simulate.clear_caches`)."""
+    from jaxsph.simulate import clear_caches as clear_jaxsph
+    _objective.cache_clear()
+    clear_jaxsph()
 
 
 def _flag_names(flags: int) -> str:

@@ -188,6 +188,35 @@ def test_the_line_search_runs_the_compiled_loss_and_traces_it_once():
     assert fit.theta["b"] == pytest.approx(1.0, abs=1e-5)
 
 
+def test_fits_of_the_same_loss_compile_it_once():
+    """A second fit of the same loss with the same transforms (another optimiser, as
+    notebook 06 fits L-BFGS then Adam) reuses the first one's compiled value-and-grad:
+    the loss is traced once for both, and the second reports (almost) no compile time
+    (the small Sod twin: Adam after L-BFGS 9.6 -> 3.5 s, compile 6.5 -> 0.1 s).  Other
+    transforms, another start's dtype or a new loss function are other programs."""
+    from inverse.transforms import bounded
+    traced = []
+
+    def loss_fn(th):
+        traced.append(1)
+        return (th["a"] - 2.0) ** 2, jnp.uint8(0)
+
+    tr = {"a": bounded(-5.0, 5.0)}
+    fits = [calibrate.calibrate(loss_fn, {"a": 0.0}, transforms=tr, opt=opt, iterations=40,
+                                target=1e-14, log=lambda m: None)
+            for opt in (calibrate.optimizer("lbfgs", 1.0), optax.adam(0.1))]
+    assert len(traced) == 1, len(traced)
+    assert fits[0].reason == "target" and fits[0].theta["a"] == pytest.approx(2.0, abs=1e-6)
+    assert fits[1].history[0]["loss"] == pytest.approx(4.0, rel=1e-12)  # its own start
+    assert fits[1].theta["a"] > 1.0  # and its own iterates: Adam at 0.1 per step in z
+    calibrate.calibrate(loss_fn, {"a": 0.0}, transforms={"a": bounded(-6.0, 6.0)},
+                        iterations=1, log=lambda m: None)
+    assert len(traced) == 2, len(traced)
+    calibrate.calibrate(lambda th: loss_fn(th), {"a": 0.0}, transforms=tr, iterations=1,
+                        log=lambda m: None)
+    assert len(traced) == 3, len(traced)
+
+
 def test_a_chain_with_two_line_searches_evaluates_its_iterates_itself():
     """Two 'value' leaves in the optimiser state (optax.tree.get raises KeyError): the
     loop does not guess which is the iterate's, it evaluates the loss itself."""
