@@ -6,7 +6,7 @@ unconstrained variables z (theta = T(z), :mod:`inverse.transforms`):
     z_{k+1} = z_k + optax_update(grad_z L(T(z_k))),
 
 with ``value_and_grad`` jit-compiled once (the parameters are traced, so nothing
-recompiles inside the loop; a later fit of the same loss function with the same
+recompiles inside the loop; a later fit of a calibration file's loss with the same
 transforms reuses it, :func:`_objective`).  L-BFGS's line search evaluates the loss and gradient at
 each trial step by calling that compiled program from the update (the update program
 holds no simulation of its own); the loop takes its evaluation of the step it accepts
@@ -171,6 +171,12 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     mode ``loss_fn.gradient`` names (a calibration file's ``Problem.loss_fn`` carries
     its ``[case] gradient``), else 'reverse'.  ``Fit.gradient`` records the one used.
 
+    ``loss_fn.memoise = True`` (a calibration file's ``Problem.loss_fn`` carries it: what
+    it reads is fixed when the file is loaded): a later fit of the same function with the
+    same transforms and start dtypes reuses this fit's compiled value-and-grad
+    (:func:`_objective`).  Leave it unset on a loss that reads data you change between
+    fits: the compiled program holds what the function read when it was traced.
+
     Progress goes to ``log``: iteration 0, every ``log_every``-th, any iteration that
     ends ``log_seconds`` after the last line, and the last one.  ``interrupted()`` is
     asked after every iteration; when true the fit ends there (reason 'interrupted')
@@ -204,11 +210,10 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
            tuple((jnp.shape(z[n]), jnp.result_type(z[n]).name,
                   bool(getattr(z[n], "weak_type", False))) for n in names))
     try:
-        hash(key)
+        memo = bool(getattr(loss_fn, "memoise", False)) and hash(key) is not None
     except TypeError:  # an unhashable loss_fn (or transform): compiled for this fit only
-        vg = _objective.__wrapped__(*key)
-    else:
-        vg = _objective(*key)
+        memo = False
+    vg = _objective(*key) if memo else _objective.__wrapped__(*key)
     upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, _on_host(vg)))
     state = opt.init(z)
     compile_s = time.perf_counter() - t0
@@ -285,8 +290,9 @@ _IDENTITY = identity()  # one object, so that fits without a transform share a k
 
 @functools.lru_cache(maxsize=8)
 def _objective(loss_fn, names, transforms, gradient, avals):
-    """jit(value_and_grad(L(T(z))), has_aux) compiled for z of the given (shape, dtype)s,
-    memoised on its arguments: fits of the same loss with the same transforms (another
+    """jit(value_and_grad(L(T(z))), has_aux) compiled for z of the given (shape, dtype,
+    weak type)s.  Memoised on its arguments for a ``loss_fn`` with ``memoise = True``
+    (see :func:`calibrate`): fits of the same loss with the same transforms (another
     optimiser, learning rate or budget, notebook 06's L-BFGS then Adam) compile the run
     and its gradient once.  The 8 latest are held (with their loss functions and what
     those hold: the model, the reference data); :func:`clear_caches` forgets them."""

@@ -451,6 +451,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         return misfit(pred, ref), flags
 
     loss_fn.gradient = gradient  # the mode calibrate() takes when not told (inverse.forward)
+    loss_fn.memoise = True  # its data is fixed here: fits of it may share one compiled program
 
     opt = g("optimizer", "name", str, "adam")
     if opt not in OPTIMIZERS:

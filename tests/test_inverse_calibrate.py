@@ -189,11 +189,13 @@ def test_the_line_search_runs_the_compiled_loss_and_traces_it_once():
 
 
 def test_fits_of_the_same_loss_compile_it_once():
-    """A second fit of the same loss with the same transforms (another optimiser, as
-    notebook 06 fits L-BFGS then Adam) reuses the first one's compiled value-and-grad:
-    the loss is traced once for both, and the second reports (almost) no compile time
-    (the small Sod twin: Adam after L-BFGS 9.6 -> 3.5 s, compile 6.5 -> 0.1 s).  Other
-    transforms, another start's dtype or a new loss function are other programs."""
+    """A second fit of a loss marked ``memoise = True`` (as a calibration file's is) with
+    the same transforms (another optimiser, as notebook 06 fits L-BFGS then Adam) reuses
+    the first one's compiled value-and-grad: the loss is traced once for both, and the
+    second reports (almost) no compile time (the small Sod twin: Adam after L-BFGS
+    9.6 -> 3.5 s, compile 6.5 -> 0.1 s).  Other transforms or another loss function
+    are other programs, and an unmarked loss, which may read data changed between fits,
+    is traced for every fit."""
     from inverse.transforms import bounded
     traced = []
 
@@ -201,6 +203,7 @@ def test_fits_of_the_same_loss_compile_it_once():
         traced.append(1)
         return (th["a"] - 2.0) ** 2, jnp.uint8(0)
 
+    loss_fn.memoise = True
     tr = {"a": bounded(-5.0, 5.0)}
     fits = [calibrate.calibrate(loss_fn, {"a": 0.0}, transforms=tr, opt=opt, iterations=40,
                                 target=1e-14, log=lambda m: None)
@@ -212,9 +215,23 @@ def test_fits_of_the_same_loss_compile_it_once():
     calibrate.calibrate(loss_fn, {"a": 0.0}, transforms={"a": bounded(-6.0, 6.0)},
                         iterations=1, log=lambda m: None)
     assert len(traced) == 2, len(traced)
-    calibrate.calibrate(lambda th: loss_fn(th), {"a": 0.0}, transforms=tr, iterations=1,
-                        log=lambda m: None)
+    again = lambda th: loss_fn(th)  # noqa: E731
+    again.memoise = True
+    calibrate.calibrate(again, {"a": 0.0}, transforms=tr, iterations=1, log=lambda m: None)
     assert len(traced) == 3, len(traced)
+    # unmarked: a loss reading a target that changes between fits sees the new one
+    target = [2.0]
+
+    def reads_target(th):
+        traced.append(1)
+        return (th["a"] - target[0]) ** 2, jnp.uint8(0)
+
+    for t in (2.0, 3.0):
+        target[0] = t
+        f = calibrate.calibrate(reads_target, {"a": 0.0}, transforms=tr, iterations=0,
+                                log=lambda m: None)
+        assert f.history[0]["loss"] == pytest.approx(t ** 2, rel=1e-12)
+    assert len(traced) == 5, len(traced)
 
 
 def test_a_chain_with_two_line_searches_evaluates_its_iterates_itself():
