@@ -203,16 +203,18 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     show = _progress(log, log_every, log_seconds, iterations)
 
     def theta_of(z):
-        return {n: tr[n].forward(z[n]) for n in names}
+        return _theta(tr, names, z)
 
     t0 = time.perf_counter()
     key = (loss_fn, tuple(names), tuple(tr[n] for n in names), gradient,
            tuple((jnp.shape(z[n]), jnp.result_type(z[n]).name,
                   bool(getattr(z[n], "weak_type", False))) for n in names))
-    try:
-        memo = bool(getattr(loss_fn, "memoise", False)) and hash(key) is not None
-    except TypeError:  # an unhashable loss_fn (or transform): compiled for this fit only
-        memo = False
+    memo = bool(getattr(loss_fn, "memoise", False))
+    if memo:
+        try:
+            hash(key)
+        except TypeError:  # an unhashable loss_fn (or transform): compiled for this fit only
+            memo = False
     vg = _objective(*key) if memo else _objective.__wrapped__(*key)
     upd = jax.jit(lambda g, s, z, v: _apply(opt, g, s, z, v, _on_host(vg)))
     state = opt.init(z)
@@ -288,6 +290,11 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
 _IDENTITY = identity()  # one object, so that fits without a transform share a key
 
 
+def _theta(tr, names, z):
+    """theta = T(z), parameter by parameter."""
+    return {n: tr[n].forward(z[n]) for n in names}
+
+
 @functools.lru_cache(maxsize=8)
 def _objective(loss_fn, names, transforms, gradient, avals):
     """jit(value_and_grad(L(T(z))), has_aux) compiled for z of the given (shape, dtype,
@@ -299,7 +306,7 @@ def _objective(loss_fn, names, transforms, gradient, avals):
     tr = dict(zip(names, transforms))
 
     def objective(z):
-        loss, flags = loss_fn({n: tr[n].forward(z[n]) for n in names})
+        loss, flags = loss_fn(_theta(tr, names, z))
         return loss, flags
 
     if gradient == "forward":  # grad (and L-BFGS's line search) by jvp, see forward.py

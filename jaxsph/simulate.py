@@ -409,13 +409,11 @@ def initial_carry(cfg: Config, state: State, params: Params, idx):
     compiled :func:`rhs_program` (an integrator's ``init`` evaluates the right-hand side
     once, at ``state``, and arranges its output without arithmetic)."""
     out = rhs_program(cfg)(state, params, idx)
-    seen = []
 
     def f(s):
-        if s is not state or seen:
+        if s is not state:
             raise RuntimeError("an integrator's init evaluated the right-hand side at "
                                "another state; use make_step(cfg)[0] under jit")
-        seen.append(s)
         return out
 
     return integrators.get(cfg).init(state, f)
