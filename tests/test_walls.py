@@ -248,10 +248,28 @@ def test_a_particle_through_a_wall_stops_the_run_with_its_index():
      r"ghost\[0\].velocity: a free-slip wall exerts no tangential stress"),
     ('[[block]]\nkind = "wall"\nlo = [0.41, 0.0]\nhi = [0.51, 0.3]\ndx = 0.05\ndensity = 1.0',
      r"block\[0\]: \d+ fluid particle\(s\) inside a wall"),
+    # rows past the domain's one cut-off of cells crowd the cells across the box: with
+    # layers = 100 on the dam break, 42,800 particles took 9 GB and 50 s to allocate
+    (FRAME.format(layers=8, extra=""), r"block\[1\].layers: block\[1\] \('block1'\): wall "
+     r"particles lie 0.275 outside the domain on axis 0, past the one neighbour cut-off "
+     r"\(0.1495\).*use layers <= 5 \(it has 8\)"),
+    ('[[block]]\nkind = "wall"\nlo = [-0.4, 0.0]\nhi = [-0.1, 0.8]\ndx = 0.05\ndensity = 1.0',
+     r"block\[1\]: block\[1\] \('block1'\): wall particles lie 0.275 outside.*make the block "
+     r"thinner, or widen \[domain\]"),
 ])
 def test_bad_walls(walls_text, match):
     with pytest.raises(SceneError, match=match):
         loads(TANK.format(effects="", vy=0.0, walls=walls_text), file="walls.toml")
+
+
+def test_the_most_layers_the_refusal_names_load():
+    """layers <= 5, as the message above says: the outer rows stay in the cells' box."""
+    sc = loads(TANK.format(effects="", vy=0.0, walls=FRAME.format(layers=5, extra="")),
+               file="walls.toml")
+    assert float(sc.state.x[:, 0].min()) == pytest.approx(-0.225)
+    with pytest.raises(SceneError, match=r"use layers <= 5 \(it has 6\)"):
+        loads(TANK.format(effects="", vy=0.0, walls=FRAME.format(layers=6, extra="")),
+              file="walls.toml")
 
 
 def test_a_cut_off_far_below_the_domain_is_refused_before_it_fills_the_memory():
