@@ -507,6 +507,13 @@ def _build(raw: dict, file: str) -> Scene:
                              key="effects.density_diffusion")
         prm["delta"] = dd.get("delta", float, 0.1, positive=True)
         dd.finish()
+    h0 = h_factor * dx_ref
+    h_max = h_max_factor * h0
+    if smoothing == "variable":
+        # the largest h the initial state needs, times the allowed growth
+        m_all = np.concatenate([b.rho * b.dx**dim for b in blocks])
+        rho_all = np.concatenate([b.rho for b in blocks])
+        h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
     repulsive = any(b.model is not None and b.model.type == "repulsive" for b in blocks) or \
         any(g.repulsive for g in ghosts)
     rep_t = _Table(raw.get("repulsion", {}), "repulsion", file)
@@ -527,13 +534,28 @@ def _build(raw: dict, file: str) -> Scene:
         prm["wall_D"] = D
         # "put the wall line r0 from the first fluid row": a repulsive ghost plane's line
         # is the plane itself, which the first row faces from dx/2 on a lattice
-        gaps = [float(np.min(np.abs(fl[:, g.axis] - g.at))) for g in ghosts if g.repulsive]
-        gap = min(gaps) if gaps else None
+        gaps = [(float(np.min(np.abs(fl[:, g.axis] - g.at))), "a repulsive ghost plane")
+                for g in ghosts if g.repulsive]
+        # a repulsive wall block's line is its particles: the nearest fluid particle
+        # within kappa h_max (the farthest a pair is sure to be in the neighbour list)
+        kappa = _kernel_kappa(kernel)
+        for i, b in enumerate(blocks):
+            if b.model is not None and b.model.type == "repulsive":
+                d = _min_distance(fl, b.x, kappa * h_max)
+                if d is not None:
+                    gaps.append((d, f"the particles of block[{i}] ({b.name!r})"))
+        gap, where = min(gaps) if gaps else (None, "")
         r0 = rep_t.get("r0", float, dx_ref if gap is None else min(dx_ref, gap), positive=True)
+        if r0 > kappa * h_max * (1 + 1e-9):
+            raise rep_t.err("r0", f"{r0:g} is beyond the kernel support kappa h_max = "
+                                  f"{kappa * h_max:.4g}: the neighbour list holds no pair "
+                                  f"that far, so the force would stop there, not at r0; "
+                                  f"give r0 <= {kappa * h_max:.4g}")
         if gap is not None and r0 > gap * (1 + 1e-6):
-            raise rep_t.err("r0", f"{r0:g} reaches past the first fluid row, {gap:g} from a "
-                                  f"repulsive ghost plane: the force would kick it off the "
-                                  f"wall at the first step; give r0 <= {gap:g} (the default)")
+            raise rep_t.err("r0", f"{r0:g} reaches past the first fluid row, {gap:g} from "
+                                  f"{where}: the force would kick it off the wall at the "
+                                  f"first step; give r0 <= {gap:g} (the default is "
+                                  f"{min(dx_ref, gap):g})")
         prm["wall_r0"] = r0
         powers = (rep_t.get("p1", int, 12, positive=True), rep_t.get("p2", int, 4, positive=True))
         if not powers[0] > powers[1]:
@@ -597,13 +619,6 @@ def _build(raw: dict, file: str) -> Scene:
     output = out_t.get("file", str, None)
     out_t.finish()
 
-    h0 = h_factor * dx_ref
-    h_max = h_max_factor * h0
-    if smoothing == "variable":
-        # the largest h the initial state needs, times the allowed growth
-        m_all = np.concatenate([b.rho * b.dx**dim for b in blocks])
-        rho_all = np.concatenate([b.rho for b in blocks])
-        h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
     from .kernels import get as get_kernel
     kappa = get_kernel(kernel).kappa
     thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
@@ -686,6 +701,37 @@ def _effect_table(eff, k, file):
     if v is False:
         return None
     return _Table(v, f"effects.{k}", file)
+
+
+def _kernel_kappa(kernel: str) -> float:
+    from .kernels import get as get_kernel
+    return get_kernel(kernel).kappa
+
+
+def _min_distance(a, b, r: float):
+    """The smallest distance |a_i - b_j| below ``r`` between two point sets (n, d) and
+    (m, d), or None when no pair is that close: a hash of cells of size r, so only the
+    pairs in neighbouring cells are measured."""
+    if not len(a) or not len(b):
+        return None
+    lo = np.minimum(a.min(0), b.min(0))
+    ca = np.floor((a - lo) / r).astype(np.int64) + 1
+    cb = np.floor((b - lo) / r).astype(np.int64) + 1
+    dims = tuple(int(v) for v in np.maximum(ca.max(0), cb.max(0)) + 2)
+    kb = np.ravel_multi_index(cb.T, dims)
+    order = np.argsort(kb)
+    kb = kb[order]
+    best = np.inf
+    for off in np.ndindex(*(3,) * a.shape[1]):
+        k = np.ravel_multi_index((ca + np.asarray(off) - 1).T, dims)
+        s, e = np.searchsorted(kb, k, "left"), np.searchsorted(kb, k, "right")
+        n = e - s
+        if not n.any():
+            continue
+        i = np.repeat(np.arange(len(a)), n)
+        j = order[np.repeat(s, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
+        best = min(best, float(np.min(np.linalg.norm(a[i] - b[j], axis=1))))
+    return best if best < r else None
 
 
 def _max_speed(blocks) -> float:

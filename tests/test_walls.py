@@ -349,6 +349,48 @@ def test_repulsive_ghosts_reach_the_first_row_and_no_further():
               file="walls.toml")
 
 
+REPULSIVE_FLOOR = """
+[[block]]
+kind = "wall"
+shape = "surface"
+boundary = "repulsive"
+lo = [0.2, 0.2]
+hi = [0.7, 0.8]
+dx = 0.025
+sides = ["bottom"]
+[repulsion]
+D = 1.0
+"""
+
+
+def test_a_repulsive_wall_blocks_r0_reaches_the_first_row_and_no_further():
+    """The floor's particles stand 0.025 below the first fluid row (dx = 0.05): the
+    default r0 is that gap, as for a repulsive ghost plane. A larger r0 kicked the row at
+    the first step (the force limit on dt fell 2x); an r0 beyond kappa h_max = 0.13 gave a
+    force cut at the neighbour list's reach and a dt of 5e-9 s (r0 = 0.3): both refused."""
+    sc = loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR), file="walls.toml")
+    assert float(sc.params.wall_r0) == pytest.approx(0.025)
+    with pytest.raises(SceneError, match=r"repulsion.r0: 0.05 reaches past the first fluid "
+                                         r"row, 0.025 from the particles of block\[1\]"):
+        loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR + "r0 = 0.05"),
+              file="walls.toml")
+    with pytest.raises(SceneError, match=r"repulsion.r0: 0.3 is beyond the kernel support "
+                                         r"kappa h_max = 0.13"):
+        loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR + "r0 = 0.3"),
+              file="walls.toml")
+
+
+def test_min_distance_matches_all_pairs():
+    from jaxsph.scene import _min_distance
+    rng = np.random.default_rng(0)
+    for dim in (1, 2, 3):
+        a, b = rng.uniform(0, 1, (300, dim)), rng.uniform(0.5, 1.5, (200, dim))
+        d = np.min(np.linalg.norm(a[:, None] - b[None], axis=-1))
+        for r in (0.5 * d, 1.01 * d, 0.3):
+            got = _min_distance(a, b, r)
+            assert (got is None) if d >= r else got == pytest.approx(d, rel=1e-12)
+
+
 @pytest.mark.parametrize("shape, boundary, rows", [("frame", "dummy", 3),
                                                     ("surface", "repulsive", 1)])
 def test_a_1d_wall_without_sides_closes_both_ends(shape, boundary, rows):
