@@ -300,13 +300,16 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if "perturb" in spec:
             perturb[name] = _perturbation(spec["perturb"], coords, fluid, cfg, st0, file, key)
 
-    if "h_factor" in theta0 and "h_factor" not in perturb:
-        # constant h: above h_max/dx the run misses pairs (it stops with a guard flag);
-        # variable h: a dummy wall must still fill kappa h (as the scene file requires)
-        for label, v in (("initial", theta0["h_factor"]), ("upper", bounds["h_factor"][1])):
-            why = v is not None and model.scene.h_factor_problem(float(v))
+    for name in ("h_factor", "wall_r0"):
+        # h_factor, constant h: above h_max/dx the run misses pairs (it stops with a guard
+        # flag); variable h: a dummy wall must still fill kappa h (as the scene file
+        # requires); wall_r0: not past the list's reach
+        if name not in theta0 or name in perturb:
+            continue
+        for label, v in (("initial", theta0[name]), ("upper", bounds[name][1])):
+            why = v is not None and model.scene.value_problem(name, float(v))
             if why:
-                raise CalibrationError(f"{label}: {why}", file=file, key="parameters.h_factor")
+                raise CalibrationError(f"{label}: {why}", file=file, key=f"parameters.{name}")
     unread = dependence.not_read([n for n in theta0 if n in PARAM_NAMES and n not in perturb],
                                  cfg, st0, prm0, model.nbrs.idx)
     if unread:  # a zero gradient: the fit could only stall where it starts
@@ -427,8 +430,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                 raise CalibrationError(f"unknown parameter{suggest(k, PARAM_NAMES)}",
                                        file=file, key=f"reference.twin.{k}")
             why = k in PARAM_DOMAINS and eos.domain_error(cfg.eos, k, truth[k])
-            if not why and k == "h_factor":  # the cut-off, and (variable h) the walls
-                why = model.scene.h_factor_problem(float(truth[k]))
+            if not why:  # h_factor: the cut-off and (variable h) the walls; wall_r0
+                why = model.scene.value_problem(k, float(truth[k]))
             if why:
                 raise CalibrationError(why, file=file, key=f"reference.twin.{k}")
         unread = dependence.not_read([k for k in truth if k not in theta0], cfg, st0, prm0,

@@ -352,9 +352,10 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     unread = dependence.not_read(values, cfg, st0, prm0, nbrs.idx)
     if unread:  # every member would be the same run
         raise SweepError(f"--param {dependence.explain(unread, cfg)}")
-    if "h_factor" in values:  # constant h: pairs beyond the cut-off would be missing;
-        # variable h: a dummy wall thinner than kappa h, which the scene file refuses
-        why = sc.h_factor_problem(float(np.max(values["h_factor"])))
+    for name in ("h_factor", "wall_r0"):  # h_factor, constant h: pairs beyond the cut-off
+        # would be missing; variable h: a dummy wall thinner than kappa h, which the
+        # scene file refuses; wall_r0: a force past the list's reach
+        why = name in values and sc.value_problem(name, float(np.max(values[name])))
         if why:
             raise SweepError(f"--param {why}")
     local = -(-m // nd)  # members per device

@@ -202,6 +202,18 @@ class Scene:
                     f"{reach:.4g}; it has {b.layers}")
         return None
 
+    def value_problem(self, name: str, value: float) -> str | None:
+        """Why this scene cannot run with the constant ``name`` at ``value`` (a sweep
+        member, a fit's start, upper bound or twin), as its file would refuse it, or
+        None: h_factor (:meth:`h_factor_problem`), or a repulsive wall_r0 beyond kappa
+        h_max, past which the neighbour list has no pairs."""
+        if name == "h_factor":
+            return self.h_factor_problem(value)
+        if name == "wall_r0":
+            from .simulate import check_wall_r0
+            return check_wall_r0(value, self.cfg)
+        return None
+
     def initial_state(self, params=None):
         """The initial state this scene file gives with the constants ``params`` (a
         :class:`~jaxsph.state.Params`, traced or not; default the scene's own): the
@@ -546,7 +558,8 @@ def _build(raw: dict, file: str) -> Scene:
                     gaps.append((d, f"the particles of block[{i}] ({b.name!r})"))
         gap, where = min(gaps) if gaps else (None, "")
         r0 = rep_t.get("r0", float, dx_ref if gap is None else min(dx_ref, gap), positive=True)
-        if r0 > kappa * h_max * (1 + 1e-9):
+        rep_blocks = any(b.model is not None and b.model.type == "repulsive" for b in blocks)
+        if rep_blocks and r0 > kappa * h_max * (1 + 1e-9):  # (a ghost plane needs no list)
             raise rep_t.err("r0", f"{r0:g} is beyond the kernel support kappa h_max = "
                                   f"{kappa * h_max:.4g}: the neighbour list holds no pair "
                                   f"that far, so the force would stop there, not at r0; "

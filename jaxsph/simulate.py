@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import eos as eos_mod, integrators, neighbours, walls
+from . import eos as eos_mod, integrators, kernels, neighbours, walls
 from .integrators import Carry
 from .pairs import displacement_fn
 from .rhs import make_rhs
@@ -49,7 +49,8 @@ OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING, RHO_RANGE, NEGATIVE_U, LEFT_DOMAIN
 FLAGS = {OVERFLOW: "neighbour-list overflow",
          NONFINITE: "non-finite value or non-positive density",
          SKIN: "particle moved more than half the skin within a block",
-         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off)",
+         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off), or "
+                  "a repulsive wall's r0 beyond kappa h_max",
          CROSSING: "fluid particle crossed a wall",
          RHO_RANGE: "fluid density outside the scene's guards.density_range",
          NEGATIVE_U: "negative internal energy",
@@ -119,12 +120,18 @@ def h_factor_limit(cfg: Config):
 
 
 def _param_flags(params: Params, cfg: Config):
-    """H_RANGE when a constant h = h_factor dx is above the h_max the list was built for:
-    pairs between kappa h_max and kappa h would be missing (a sweep or a fit can set it)."""
+    """H_RANGE when a constant h = h_factor dx is above the h_max the list was built for
+    (pairs between kappa h_max and kappa h would be missing), or when repulsive wall
+    particles' r0 is beyond kappa h_max (the force would stop at the list's reach): a
+    sweep or a fit can set either."""
+    out = jnp.zeros((), bool)
     limit = h_factor_limit(cfg)
-    if limit is None:
-        return jnp.zeros((), jnp.uint8)
-    return jnp.where(params.h_factor > limit * (1.0 + 1e-6), H_RANGE, 0).astype(jnp.uint8)
+    if limit is not None:
+        out = out | (params.h_factor > limit * (1.0 + 1e-6))
+    if walls.repulsive_codes(cfg):
+        reach = kernels.get(cfg.kernel).kappa * cfg.h_max
+        out = out | (params.wall_r0 > reach * (1.0 + 1e-6))
+    return jnp.where(out, H_RANGE, 0).astype(jnp.uint8)
 
 
 def check_h_factor(h_factor, cfg: Config) -> str | None:
@@ -136,6 +143,20 @@ def check_h_factor(h_factor, cfg: Config) -> str | None:
             f"h_max {cfg.h_max:.6g} the neighbour cut-off was built for (h_factor <= "
             f"{limit:.6g}); multiply the scene's sph.h_max_factor by at least "
             f"{h_factor / limit:.4g}")
+
+
+def check_wall_r0(r0, cfg: Config) -> str | None:
+    """Why repulsive wall particles cannot act over ``r0`` (a number) with ``cfg``'s
+    neighbour list, or None: beyond kappa h_max the list holds no pairs, so the force
+    would stop at its reach, not at r0.  (Repulsive ghost planes need no list.)"""
+    if not walls.repulsive_codes(cfg):
+        return None
+    reach = kernels.get(cfg.kernel).kappa * cfg.h_max
+    if not r0 > reach * (1.0 + 1e-6):
+        return None
+    return (f"wall_r0 {r0:.6g} is beyond the kernel support kappa h_max = {reach:.4g}: the "
+            f"neighbour list holds no pair that far, so the repulsive force would stop "
+            f"there, not at r0")
 
 
 def shorter_blocks(k: int, steps_per_frame: int) -> int:
@@ -483,6 +504,9 @@ class Simulation:
         why = check_h_factor(float(params.h_factor), cfg)
         if why:
             raise SimulationError(why, quantity="h")
+        why = check_wall_r0(float(params.wall_r0), cfg)
+        if why:
+            raise SimulationError(why, quantity="wall_r0")
         self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self._cap_mult = 1.25

@@ -434,3 +434,47 @@ dt = 1e-4
                             else ""), file="tube.toml")
     x = np.asarray(sc.state.x)[np.asarray(sc.state.kind) != 0, 0]
     assert np.sum(x <= 1e-4) == rows and np.sum(x >= 1.0 - 1e-4) == rows, x
+
+
+def test_a_wall_r0_past_the_lists_reach_is_refused_in_sweeps_and_flagged_in_runs():
+    """wall_r0 is a Params leaf, so a sweep member or a fit can set it past kappa h_max
+    (0.13 here), where the force would stop at the neighbour list's reach without a word.
+    A sweep refuses such a member as the scene file does, a Simulation given one refuses
+    it, and a rollout flags it (H_RANGE)."""
+    import dataclasses
+
+    from inverse import sweep
+    from jaxsph.simulate import H_RANGE, make_rollout
+    sc = loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR), file="walls.toml")
+    assert sc.value_problem("wall_r0", 0.13) is None
+    with pytest.raises(sweep.SweepError, match=r"--param wall_r0 0.3 is beyond the kernel "
+                                               r"support kappa h_max = 0.13"):
+        sweep.run_sweep(sc, {"wall_r0": np.array([0.02, 0.3])}, keep_frames=False)
+    prm = dataclasses.replace(sc.params, wall_r0=jnp.asarray(0.3, sc.params.wall_r0.dtype))
+    with pytest.raises(SimulationError, match=r"wall_r0 0.3 is beyond the kernel support"):
+        Simulation(sc.cfg, sc.state, prm, t_frame=sc.t_frame, n_frames=1,
+                   steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    # a rollout (what a fit runs) flags every step it takes with such an r0
+    search = neighbours.make(sc.cfg, warn=False)
+    nbrs = neighbours.allocate_with_room(search, sc.state.x)
+    k = sc.cfg.rebuild_every
+    roll = make_rollout(sc.cfg, search, k, checkpoint="none")
+    weak = dataclasses.replace(prm, wall_D=jnp.asarray(1e-12, prm.wall_D.dtype))
+    assert int(roll(sc.state, weak, nbrs)[1]) == H_RANGE
+    assert int(roll(sc.state, dataclasses.replace(weak, wall_r0=sc.params.wall_r0),
+                    nbrs)[1]) == 0
+
+
+def test_a_fits_wall_r0_bound_past_the_lists_reach_is_refused(tmp_path, capsys):
+    from helpers import jaxsph_main
+    scene = tmp_path / "floor.toml"
+    scene.write_text(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR))
+    calib = tmp_path / "c.toml"
+    calib.write_text(f'[case]\nfile = "{scene}"\nt_end = 0.002\n'
+                     '[parameters]\nwall_r0 = {{ initial = 0.02, upper = 0.3 }}\n'
+                     '[reference]\ntwin = {{ wall_r0 = 0.022 }}\n'
+                     '[observable]\nfield = "vy"\npoints = [[0.45, 0.3]]\n'.replace("{{", "{")
+                     .replace("}}", "}"))
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(calib))
+    assert rc == 2 and "parameters.wall_r0: upper: wall_r0 0.3 is beyond the kernel " \
+                       "support kappa h_max = 0.13" in err, err
