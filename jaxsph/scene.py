@@ -1305,9 +1305,9 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     if smoothing == "variable":
         hvals = h_factor * (m / rho) ** (1.0 / dim)
     big = float(np.finfo(f).max)  # what the run's dtype holds (1e39 is inf in float32)
-    for name, a in (("velocity", v), ("density", rho), ("mass", m), ("energy", u)):
+    for what, a in (("velocity", v), ("density", rho), ("mass", m), ("energy", u)):
         if a is not None and not np.all(np.abs(a) <= big):
-            raise SceneError(f"initial {name} up to {float(np.max(np.abs(a))):.4g} is beyond "
+            raise SceneError(f"initial {what} up to {float(np.max(np.abs(a))):.4g} is beyond "
                              f"{np.dtype(f).name} (largest {big:.4g}); set scene.dtype = 'float64' or "
                              f"rescale", file=file, key="block")
     state = State(x=jnp.asarray(x, f), v=jnp.asarray(v, f), rho=jnp.asarray(rho, f),

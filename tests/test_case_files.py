@@ -32,3 +32,19 @@ def test_scene_runs_its_first_frame_as_jaxsph_run_does(path):
     assert np.all(np.isfinite(np.asarray(s.x))) and np.all(np.isfinite(np.asarray(s.v)))
     if sc.check_dt:
         assert 0.0 < sim.stats.max_dt_ratio <= 1.0
+
+
+def test_every_scene_keeps_its_own_name(capsys):
+    """The name in [scene] is what run, sweep, calibrate and info print. From 46e9c2e to
+    this test every scene was called 'energy': a loop over the initial fields reused the
+    variable that held the name."""
+    import tomllib
+
+    from helpers import jaxsph_main
+    for path in SCENES:
+        with open(path, "rb") as f:
+            want = tomllib.load(f)["scene"]["name"]
+        assert load(path).name == want, path
+    rc, out, _ = jaxsph_main(capsys, "info", SCENES[0])
+    with open(SCENES[0], "rb") as f:
+        assert rc == 0 and f"scene        {tomllib.load(f)['scene']['name']} (" in out
