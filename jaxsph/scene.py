@@ -193,6 +193,10 @@ class Scene:
         why = check_h_factor(h_factor, self.cfg)
         if why:
             return why
+        lone = _support_below_spacing(self.blocks, get_kernel(self.cfg.kernel).kappa,
+                                      h_factor, self.cfg.dx, self.cfg.smoothing)
+        if lone:
+            return lone
         thin = _thin_dummy_wall(self.blocks, get_kernel(self.cfg.kernel).kappa,
                                 self.cfg.h_max, h_factor, self.cfg.smoothing)
         if thin:
@@ -634,6 +638,9 @@ def _build(raw: dict, file: str) -> Scene:
 
     from .kernels import get as get_kernel
     kappa = get_kernel(kernel).kappa
+    lone = _support_below_spacing(blocks, kappa, h_factor, dx_ref, smoothing)
+    if lone:
+        raise SceneError(lone, file=file, key="sph.h_factor")
     thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
     if thin:
         i, b, reach, need = thin
@@ -1001,6 +1008,22 @@ def _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing):
         if (b.layers is not None and b.model.type == "dummy"
                 and b.layers * b.dx < reach * (1 - 1e-9)):
             return i, b, reach, math.ceil(reach / b.dx - 1e-9)
+    return None
+
+
+def _support_below_spacing(blocks, kappa, h_factor, dx_ref, smoothing):
+    """Why the kernel support kappa h cannot reach a fluid block's nearest lattice
+    neighbours (dx away, where W = 0), or None.  Every SPH sum would hold only each
+    particle itself: the density stays put and no force acts (h_factor 0.3 with the cubic
+    spline ran 0.05 s of the tensile-instability scene at rho 0.98 everywhere, exit 0)."""
+    for i, b in enumerate(blocks):
+        h = h_factor * (dx_ref if smoothing == "constant" else b.dx)
+        if b.kind == 0 and kappa * h <= b.dx * (1 + 1e-9):
+            return (f"h_factor {h_factor:.6g} gives a kernel support kappa h = "
+                    f"{kappa * h:.4g}, no more than block[{i}]'s spacing dx = {b.dx:.4g}: "
+                    f"no particle would reach a neighbour, so every SPH sum would hold the "
+                    f"particle alone; take h_factor well above 1/kappa = {1 / kappa:.3g} "
+                    f"(1.2 to 1.5 is usual)")
     return None
 
 

@@ -141,6 +141,10 @@ ROWS = [
     ("type-block", S("block=1"), None, "{scene}: block: write particle blocks as [[block]]"),
     # non-positive h, dx, c, density (mass = density dx^d), t_end
     ("h-zero", S("sph.h_factor=0"), None, "{scene}: sph.h_factor: must be positive, got 0.0"),
+    # kappa h no more than dx: each SPH sum held the particle alone (ran, exit 0)
+    ("h-below-spacing", S("sph.h_factor=0.25"), None,
+     "{scene}: sph.h_factor: h_factor 0.25 gives a kernel support kappa h = 0.025, no more "
+     "than block[0]'s spacing dx = 0.05: no particle would reach a neighbour"),
     ("dx-negative", S("block.0.dx=-0.05"), None,
      "{scene}: block[0].dx: must be positive, got -0.05"),
     ("c0-negative", S('eos.type="tait"', "effects.energy=false", "eos.c0=-1.0"), None,
