@@ -215,4 +215,9 @@ def _sweep(args) -> int:
             f"{len(r.times) - 1} of {sc.n_frames} (t = {r.times[-1]:.6g}); the summary is "
             f"at that time")
         return 128 + int(stops[0])
+    bad = [i for i in range(m) if sweep.member_flags(r, i) != "ok"]
+    if bad:
+        log(f"jaxsph: {len(bad)} of {m} member(s) flagged ({', '.join(map(str, bad[:10]))}"
+            f"{', ...' if len(bad) > 10 else ''}): see the table's flags column")
+        return 1
     return 0

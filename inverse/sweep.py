@@ -146,6 +146,10 @@ class SweepResult:
     dt_ratio: np.ndarray = None
     mass: np.ndarray = None  # (N,) shared, or (M, N) where the members' constants set it
     kind: np.ndarray = None  # (N,) int8, 0 = fluid
+    #: (M,) the step at which each member was first flagged (-1: never), as the step
+    #: count of a run (time = step x dt)
+    first_bad: np.ndarray = None
+    dt: float = 0.0
 
 
 def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
@@ -236,7 +240,8 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
     first(params, state, nbrs) -> (carry, nbrs) per member (``per_member``: the second
     argument is the scene's :class:`jaxsph.initial.Recipe`, and each member starts from
     the state its own constants give); frame(carry, nbrs, params,
-    step0) -> (carry, nbrs, flags, wall crossings, summaries), the summaries
+    step0) -> (carry, nbrs, flags, first flagged step (-1: none), wall crossings,
+    summaries), the summaries
     ``SUMMARIES[observable]`` with ``ref`` (:func:`summary_reference`); sharding: the
     members' NamedSharding over ``devices`` (None on one device)."""
     init, _, _ = simulate.make_step(cfg)
@@ -252,9 +257,9 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
         return init(st, p, nb1.idx), nb1
 
     def frame(carry, nb, p, step0):
-        carry, nb, f, _ = chunk(carry, nb, p, step0)
+        carry, nb, f, bad = chunk(carry, nb, p, step0)
         wall = jax.vmap(lambda s: _wall_crossing(s, cfg))(carry.state)
-        return carry, nb, f, wall, jax.vmap(lambda s, q: summ(s, q, ref))(carry.state, p)
+        return carry, nb, f, bad, wall, jax.vmap(lambda s, q: summ(s, q, ref))(carry.state, p)
 
     # the initial state and list are arguments, not constants: as constants XLA folded
     # the members' first right-hand side at compile time (3.6 s for 32 Sod members)
@@ -412,16 +417,23 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     dt = float(prm0.dt)
     dt_ratio = _dt_ratios(carry, prm_b, dt, m, cfg)
     flags = np.zeros(mp, np.uint8)
+    first_bad = np.full(mp, -1, np.int64)  # each member's first flagged step
     wall = np.zeros(mp, bool)
     summary = None
     t1 = time.perf_counter()
     k = 0
     while k < sc.n_frames:
         with neighbours.quiet():
-            c1, nb1, f, w, s = vframe(carry, nbb, prm_b, k * spf)
-        f = np.asarray(f)
+            c1, nb1, f, fb, w, s = vframe(carry, nbb, prm_b, k * spf)
+        f, fb = np.asarray(f), np.asarray(fb)
         cap = nbb.idx.shape[-1]
-        if np.any(f & OVERFLOW) and reallocations < MAX_REALLOCATIONS and (
+        # only members clean until this frame decide a retry: one flagged before runs on
+        # as it is, and a non-finite one (NaN positions overflow any list) cannot be
+        # helped by a larger list; re-running the frame for either changed nothing
+        # (a NaN member re-ran a 30-step frame 8 times, 72 s, at an unchanged capacity)
+        fresh = (flags == 0) & ((f & NONFINITE) == 0)
+        grow = np.any(fresh & ((f & OVERFLOW) != 0))
+        if grow and reallocations < MAX_REALLOCATIONS and (
                 cap < ceiling or neighbours.cell_list_overflowed(nb1)):
             # every member's list from the frame's start, 1.5x the capacity (at most the
             # ceiling) and the cells' room (a cell-list overflow is an overflow too);
@@ -429,16 +441,21 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             reallocations += 1
             mult *= 1.5
             search, nbb, vframe = rebuilt(cfg, mult, min(int(np.ceil(1.5 * cap)), ceiling))
+            new_cap = nbb.idx.shape[-1]
             say(f"sweep: a member's neighbour list overflowed in frame {k + 1} (capacity "
-                f"{cap}); running it again with capacity {nbb.idx.shape[-1]}")
+                f"{cap}); running it again with " + (
+                    f"capacity {new_cap}" if new_cap != cap else
+                    f"1.5x the cell lists' room (capacity {cap}, its ceiling)"))
             continue
         if np.any(f & OVERFLOW) and not np.any(flags & OVERFLOW):  # said once
-            why = (f"the capacity {cap} is at its ceiling, {growth:g}x the initial need "
-                   f"({need0}; guards.max_neighbour_growth)" if cap >= ceiling else
-                   f"{reallocations} re-allocations")
-            say(f"sweep: neighbour lists still overflow after {why} (particles "
-                f"clumping?); the members concerned are flagged")
-        if np.any(f & SKIN) and cfg.rebuild_every > 1:
+            why = ("a non-finite state" if not grow else
+                   f"the capacity {cap} is at its ceiling, {growth:g}x the initial need "
+                   f"({need0}; guards.max_neighbour_growth) (particles clumping?)"
+                   if cap >= ceiling else f"{reallocations} re-allocations (particles "
+                   f"clumping?)")
+            say(f"sweep: neighbour lists overflow after {why}; the members concerned "
+                f"are flagged")
+        if np.any(fresh & ((f & SKIN) != 0)) and cfg.rebuild_every > 1:
             new_k = simulate.shorter_blocks(cfg.rebuild_every, spf)
             say(f"sweep: a particle moved more than skin/2 within a block of "
                 f"{cfg.rebuild_every} steps in frame {k + 1}; rebuilding the neighbour "
@@ -447,6 +464,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             search, nbb, vframe = rebuilt(cfg, mult, cap)
             continue
         carry, nbb = c1, nb1
+        first_bad = np.where((first_bad < 0) & (fb >= 0), fb, first_bad)
         flags |= f
         dt_ratio = np.maximum(dt_ratio, _dt_ratios(carry, prm_b, dt, m, cfg))
         wall |= np.asarray(w)
@@ -467,6 +485,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     times = np.arange(k + 1) * sc.t_frame  # k < n_frames when interrupted
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
+                       first_bad=first_bad[:m], dt=dt,
                        summary=summary[:m], observable=observable,
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
@@ -488,6 +507,9 @@ DT_TOLERANCE = 1e-6
 
 def member_flags(r: SweepResult, i: int) -> str:
     parts = [simulate.describe_flags(int(r.flags[i]))] if r.flags[i] else []
+    if parts and r.first_bad is not None and r.first_bad[i] >= 0:
+        parts[0] = (f"from step {int(r.first_bad[i])} (t = {r.first_bad[i] * r.dt:.6g}): "
+                    + parts[0])
     if r.wall_crossing[i]:
         parts.append("wall crossing")
     if r.dt_ratio is not None and r.dt_ratio[i] > 1 + DT_TOLERANCE:
@@ -543,7 +565,8 @@ def summary_table(r: SweepResult) -> str:
 def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool = False):
     """Datasets with a leading member axis: params/<name> (M,), position (M, F+1, N, d),
     velocity, density, pressure and (with an energy equation) energy (M, F+1, N), flags
-    (M,), overflow/nonfinite/wall_crossing (M,), summary/<observable> (M,), dt_ratio
+    (M,), first_flagged_step (M,; -1: never) and first_flagged_time (M,; NaN: never),
+    overflow/nonfinite/wall_crossing (M,), summary/<observable> (M,), dt_ratio
     (M,): the largest dt / time-step limit; time (F+1,); kind (N,) and mass, (N,) shared
     by the members as in ``jaxsph run``'s file, or (M, N) where the swept constants set
     it (hydrostatic blocks and c0, rho0 or gamma).
@@ -564,6 +587,9 @@ def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool =
         for k, v in r.frames.items():
             f.create_dataset(k, data=v, compression="gzip")
         f["flags"] = r.flags
+        if r.first_bad is not None:
+            f["first_flagged_step"] = r.first_bad
+            f["first_flagged_time"] = np.where(r.first_bad >= 0, r.first_bad * r.dt, np.nan)
         f["overflow"] = (r.flags & OVERFLOW) != 0
         f["nonfinite"] = (r.flags & NONFINITE) != 0
         f["wall_crossing"] = r.wall_crossing

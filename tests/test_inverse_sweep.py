@@ -465,3 +465,52 @@ def test_a_signal_ends_the_sweep_with_the_frames_done(tmp_path):
         m, v = f["mass"][:], f["velocity"][:, -1]
         np.testing.assert_allclose(0.5 * np.sum(m * np.sum(v ** 2, -1), -1),
                                    f["summary/kinetic_energy"][:], rtol=1e-10)
+
+
+def test_each_member_is_dated_where_a_single_run_stops():
+    """Particles thrown at a floor cross it; each member's first flagged step is the step
+    a single run with the member's constants stops at (its SimulationError), and the
+    table and the file say it (the sweep kept only a flags bit before)."""
+    import dataclasses
+    import sys
+
+    import jax.numpy as jnp
+    sys.path.insert(0, os.path.dirname(__file__))
+    from test_walls import FRAME, TANK
+
+    from jaxsph.scene import loads
+    from jaxsph.simulate import SimulationError
+    sc = loads(TANK.format(effects="", vy=-10.0, walls=FRAME.format(layers=3, extra="")),
+               file="thrown.toml")
+    r = sweep.run_sweep(sc, {"c0": np.array([10.0, 12.0])}, keep_frames=False)
+    for i, c0 in enumerate((10.0, 12.0)):
+        prm = dataclasses.replace(sc.params, c0=jnp.asarray(c0, sc.params.c0.dtype))
+        sim = Simulation(sc.cfg, sc.state, prm, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                         steps_per_frame=sc.steps_per_frame, log=lambda m: None,
+                         check_dt=False)
+        with pytest.raises(SimulationError, match="crossed a wall") as e:
+            sim.run()
+        assert r.first_bad[i] == e.value.step
+        assert f"from step {e.value.step} (t = {e.value.time:.6g}): " in sweep.member_flags(r, i)
+
+
+def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
+    """c0 = 100 runs at the dt of c0 = 10 (7x its limit) and goes NaN; NaN positions
+    overflow every list. The sweep re-ran the frame 8 times for it (72 s for 30 steps,
+    six times at an unchanged capacity) and exited 0; now the member is flagged from its
+    first bad step, the other runs on, and the exit status is 1."""
+    case = os.path.join(ROOT, "cases", "tensile_instability_2d.toml")
+    out = tmp_path / "s.h5"
+    rc, table, err = jaxsph_main(capsys, "sweep", case, "--t-end", "0.03", "--set",
+                                 "block.0.dx=0.04", "--set", "time.output_every=0.03",
+                                 "--param", "c0=10,100", "--out", str(out))
+    assert rc == 1 and "running it again" not in err, err
+    assert "1 of 2 member(s) flagged (1)" in err
+    with h5py.File(out) as f:
+        assert f.attrs["reallocations"] == 0
+        step, t, flags = f["first_flagged_step"][:], f["first_flagged_time"][:], f["flags"][:]
+        assert step[0] == -1 and np.isnan(t[0]) and flags[0] == 0
+        assert 0 < step[1] <= 30 and flags[1] & 2  # NONFINITE
+        dt = float(f["time"][-1]) / 30
+        assert t[1] == pytest.approx(step[1] * dt, rel=1e-6)  # dt in float32
+    assert table.splitlines()[1].endswith("ok")
