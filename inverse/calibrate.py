@@ -129,12 +129,16 @@ class Fit:
     run_s: float = 0.0
     best_iteration: int = 0  # the iteration theta and loss come from
     gradient: str = "reverse"  # how the loss was differentiated (inverse.forward)
+    #: reason 'flags': the iterate that failed (iteration, loss, grad_norm, the guard
+    #: flags and the parameters' values), which history (good iterates only) leaves out
+    failed: dict | None = None
 
     def as_dict(self) -> dict:
         return dict(theta=self.theta, loss=self.loss, iterations=self.iterations,
                     best_iteration=self.best_iteration, reason=self.reason,
                     initial_loss=self.initial_loss, compile_s=self.compile_s,
-                    run_s=self.run_s, history=self.history, gradient=self.gradient)
+                    run_s=self.run_s, history=self.history, gradient=self.gradient,
+                    failed=self.failed)
 
 
 def _progress(log, every: int, seconds: float, budget: int):
@@ -226,7 +230,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     # small Sod twin); the compiled update takes either
     upd_c = None
     t1 = time.perf_counter()
-    history, reason, stall = [], "budget", 0
+    history, reason, stall, failed = [], "budget", 0, None
     best = None
     prev = None
     init_loss = math.nan
@@ -243,8 +247,12 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
                               (f"|grad| {gnorm}", not math.isfinite(gnorm))) if b]
         if bad:
             reason = "flags"
-            log(f"calibrate: {'; '.join(bad)} at iteration {k}; keeping the best iterate "
-                f"before it")
+            failed = dict(iteration=k, loss=loss, grad_norm=gnorm, flags=int(flags),
+                          **theta)
+            at = ", ".join(f"{n} = {v:.6g}" for n, v in theta.items())
+            log(f"calibrate: {'; '.join(bad)} at iteration {k} ({at}); keeping the best "
+                f"iterate before it (a run of the case with these values stops with the "
+                f"step, time and particles)")
             break
         history.append(dict(iteration=k, loss=loss, grad_norm=gnorm, **theta))
         if best is None or loss < best[1]:
@@ -284,7 +292,7 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     k = history[-1]["iteration"] if history else 0
     return Fit(theta=theta, loss=loss, iterations=k, reason=reason, initial_loss=init_loss,
                history=history, compile_s=compile_s, run_s=time.perf_counter() - t1,
-               best_iteration=k_best, gradient=gradient)
+               best_iteration=k_best, gradient=gradient, failed=failed)
 
 
 _IDENTITY = identity()  # one object, so that fits without a transform share a key

@@ -162,6 +162,8 @@ def _write_history(path, fit, pb):
                 f.attrs[f"fitted_{k}"] = v
             for k, v in (pb.truth or {}).items():
                 f.attrs[f"truth_{k}"] = v
+            for k, v in (fit.failed or {}).items():  # the iterate a guard stopped
+                f.attrs[f"failed_{k}"] = v
             f.attrs["parameters"] = list(pb.names)
             for k in ("loss", "reason", "iterations", "best_iteration", "initial_loss",
                       "compile_s", "run_s", "calibration", "gradient"):

@@ -545,6 +545,33 @@ def test_a_non_finite_gradient_stops_the_fit_where_it_appears():
     assert any("|grad| nan at iteration 0" in ln for ln in lines), lines
 
 
+def test_a_fit_stopped_by_guard_flags_names_the_iterate_that_tripped_them(tmp_path):
+    """The run 'blows up' (flags 2, non-finite) for a > 2 on the way to 3: the log line,
+    fit.failed and the history file give that iterate's value (they gave only the flags,
+    and the history only the good iterates before it)."""
+    from types import SimpleNamespace
+    from inverse.cli import _write_history
+    loss = lambda th: ((th["a"] - 3.0) ** 2,  # noqa: E731
+                       jnp.where(th["a"] > 2.0, 2, 0).astype(jnp.uint8))
+    lines = []
+    fit = calibrate.calibrate(loss, {"a": 0.0}, opt=calibrate.optimizer("adam", 0.7),
+                              iterations=10, log=lines.append)
+    assert fit.reason == "flags" and fit.failed["flags"] == 2
+    a = fit.failed["a"]
+    assert a > 2.0 and all(h["a"] <= 2.0 for h in fit.history)
+    assert fit.failed["iteration"] == fit.history[-1]["iteration"] + 1
+    assert any(f"at iteration {fit.failed['iteration']} (a = {a:.6g})" in ln
+               for ln in lines), lines
+    path = tmp_path / "h.json"
+    _write_history(str(path), fit, SimpleNamespace(path="c.toml", truth=None, names=("a",)))
+    assert json.loads(path.read_text())["failed"]["a"] == pytest.approx(a)
+    import h5py
+    _write_history(str(tmp_path / "h.h5"), fit, SimpleNamespace(path="c.toml", truth=None,
+                                                                names=("a",)))
+    with h5py.File(tmp_path / "h.h5") as f:
+        assert f.attrs["failed_a"] == pytest.approx(a) and f.attrs["failed_flags"] == 2
+
+
 def test_a_start_that_rounds_onto_its_bound_is_refused():
     """A start 1e-9 (relative) below the upper bound 4: d theta/dz ~ 1e-9, so the fit could
     not move it; in float32 (a process of its own) 3.9999999 even rounds onto the bound,
