@@ -204,6 +204,11 @@ def entry():
         # at exit does not fail again
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         code = 1
+    except KeyboardInterrupt:
+        # Ctrl-C outside a run's own handling (loading the scene, compiling): it printed
+        # JAX's traceback; the run's frames, if any, are already closed in the file
+        print("jaxsph: interrupted (SIGINT)", file=sys.stderr)
+        code = 130
     sys.exit(code)
 
 
@@ -458,6 +463,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         except OSError as e:
             return _err(f"{out}: cannot write output: {e}")
 
+    n_before = writer.n_frames  # a resumed file's frames (0 for a new file)
     sim_box = []  # the Simulation, once built (the writer stores its checkpoint)
     last_frame = [None, None]  # step, time of the last frame written
 
@@ -492,7 +498,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         name = signal.Signals(signum).name
         where = (f" after step {last_frame[0]} (t = {last_frame[1]:.6g})"
                  if last_frame[0] is not None else "")
-        print(f"\njaxsph: stopped by {name}{where}; {writer.n_frames} frames kept in {out} "
+        print(f"\njaxsph: stopped by {name}{where}; {_frames(writer.n_frames)} kept in {out} "
               f"(continue with --resume {out})", file=sys.stderr, flush=True)
         return 128 + int(signum)
 
@@ -525,9 +531,14 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
     ratio = (f"; largest dt / time-step limit {sim.stats.max_dt_ratio:.3g}"
              if sim.check_dt else "")
     walls = ", wall crossings: 0" if sc.cfg.no_go else ""
-    log(f"jaxsph: wrote {writer.n_frames} frames to {out} "
+    total = f" ({writer.n_frames} in all)" if n_before else ""
+    log(f"jaxsph: wrote {_frames(writer.n_frames - n_before)} to {out}{total} "
         f"({sim.stats.steps} steps in {sim.stats.run_s:.2f} s{ratio}{walls})")
     return 0
+
+
+def _frames(n: int) -> str:
+    return f"{n} frame" + ("" if n == 1 else "s")
 
 
 def _guard_options(sc, args) -> dict:

@@ -88,6 +88,23 @@ def test_a_reader_that_goes_away_ends_the_command_quietly():
         os.close(w)
     assert p.returncode == 1 and "Traceback" not in p.stderr and "Error" not in p.stderr, p.stderr
 
+def test_ctrl_c_while_the_scene_loads_is_one_line_and_status_130(monkeypatch, capsys):
+    """SIGINT before the run's own stop handling (loading, compiling: seconds for a large
+    scene) printed JAX's KeyboardInterrupt traceback and died by the signal."""
+    import jaxsph.scene
+    from jaxsph import cli
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(jaxsph.scene, "load", interrupted)
+    monkeypatch.setattr(sys, "argv", ["jaxsph", "info",
+                                      os.path.join(ROOT, "cases", "taylor_green_2d.toml")])
+    with pytest.raises(SystemExit) as e:
+        cli.entry()
+    assert e.value.code == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["jaxsph: interrupted (SIGINT)"]
+
+
 @pytest.mark.parametrize("case,line", [
     ("hydrostatic_tank_2d", "initial      set by c0, rho0, gamma (hydrostatic density and mass)"),
     ("sod_shock_tube_1d", "initial      set by gamma (u = p / ((gamma - 1) rho) from the "

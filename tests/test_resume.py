@@ -161,8 +161,11 @@ def test_resume_to_a_t_end_that_rounds_dt_differently(tmp_path, capsys):
     every = ["--set", "time.output_every=0.003"]
     part, whole = str(tmp_path / "part.h5"), str(tmp_path / "whole.h5")
     assert main(["run", SOD, "--out", part, "--quiet", "--t-end", "0.006", *every]) == 0
-    assert main(["run", SOD, "--resume", part, "--quiet", "--t-end", "0.009", *every]) == 0, \
+    capsys.readouterr()
+    assert main(["run", SOD, "--resume", part, "--t-end", "0.009", *every]) == 0, \
         capsys.readouterr().err
+    # the summary counts this call's frames (it gave the file's 4 as written)
+    assert f"jaxsph: wrote 1 frame to {part} (4 in all) (" in capsys.readouterr().err
     assert main(["run", SOD, "--out", whole, "--quiet", "--t-end", "0.009", *every]) == 0
     a, b = output.read(part), output.read(whole)
     import tomllib
@@ -323,5 +326,5 @@ def test_a_second_signal_stops_a_long_frame_at_once(tmp_path):
         proc.kill()
     assert time.monotonic() - t0 < 10.0, err
     assert proc.returncode == 143 and "Traceback" not in err, err
-    assert "jaxsph: stopped by SIGTERM" in err and "1 frames kept" in err, err
+    assert "jaxsph: stopped by SIGTERM" in err and "1 frame kept" in err, err
     assert len(output.read(out)["time"]) == 1  # the initial state, readable
