@@ -326,9 +326,11 @@ def config_mismatch(file_config: str, scene_config: str) -> str | None:
     count it implies) may differ: a resume may run further than the first run."""
     import tomllib
     a, b = _flat(tomllib.loads(file_config)), _flat(tomllib.loads(scene_config))
-    # the dtype first (it changes how every number prints), then user keys, then resolved
+    # the dtype first (it changes how every number prints), then user keys, then dt
+    # (which follows from them: a new output_every named dt instead), then resolved
     for k in sorted(set(a) | set(b), key=lambda k: (k != ("scene", "dtype"),
-                                                     k[0] == "resolved", k)):
+                                                     k[0] == "resolved",
+                                                     k == ("time", "dt"), k)):
         if k in _IGNORED_ON_RESUME or a.get(k) == b.get(k):
             continue
         if k == ("time", "dt") and _same_dt(a.get(k), b.get(k)):

@@ -197,6 +197,13 @@ def test_resume_refuses_another_scene(tmp_path, capsys, uninterrupted):
     assert capsys.readouterr().err.strip() == (
         f"jaxsph: error: {part}: cannot resume: the file was written for another scene: "
         f"scene.dtype: 'float64' in the file, 'float32' here")
+    # a new frame length is named as such, not by the dt that follows from it
+    rc = main(["run", TG, "--resume", part, "--quiet", *TG_ARGS, "--set",
+               "time.output_every=0.004"])
+    assert rc == 2
+    assert capsys.readouterr().err.strip().endswith(
+        "the file was written for another scene: time.output_every: 0.01 in the file, "
+        "0.004 here")
     rc = main(["run", TG, "--resume", part, "--quiet", *TG_ARGS, "--set", "block.0.dx=0.1"])
     assert rc == 2
     assert capsys.readouterr().err.strip() == (
