@@ -595,6 +595,10 @@ def read_checkpoint(path) -> dict:
 def read_frame(path, index: int = -1) -> dict:
     """Read one frame: its fields plus ``time`` (float), ``step`` (int),
     and the static ``mass`` and ``kind`` arrays.  ``index`` may be negative."""
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+        raise TypeError(f"frame index {index!r}: give an int (read_frame(path, 1.7) read "
+                        f"frame 1); the frame nearest a time t is "
+                        f"numpy.argmin(abs(read(path)['time'] - t))")
     with h5py.File(os.fspath(path), "r") as f:
         nf = f["time"].shape[0]
         i = int(index)

@@ -80,6 +80,9 @@ def test_round_trip(tmp_path, dim, dtype):
     np.testing.assert_array_equal(read_frame(path)["position"], frames[-1]["position"])
     with pytest.raises(IndexError):
         read_frame(path, 3)
+    with pytest.raises(TypeError, match=r"frame index 1.7: give an int"):
+        read_frame(path, 1.7)  # a time, or a typo: it read frame 1
+    assert read_frame(path, np.int64(1))["step"] == frames[1]["step"]
 
 
 def test_layout_attrs_dtypes_chunking(tmp_path):
