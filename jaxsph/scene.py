@@ -728,29 +728,33 @@ def _kernel_kappa(kernel: str) -> float:
     return get_kernel(kernel).kappa
 
 
-def _min_distance(a, b, r: float):
-    """The smallest distance |a_i - b_j| below ``r`` between two point sets (n, d) and
-    (m, d), or None when no pair is that close: a hash of cells of size r, so only the
-    pairs in neighbouring cells are measured."""
-    if not len(a) or not len(b):
-        return None
+def _cell_pairs(a, b, r: float):
+    """Yield (i, j) index arrays of the pairs (a_i, b_j) of two point sets (n, d) and
+    (m, d) in the same or adjacent cells of size ``r``, one neighbour-cell offset at a
+    time: every pair closer than r is among them, and no pair is measured twice."""
     lo = np.minimum(a.min(0), b.min(0))
     ca = np.floor((a - lo) / r).astype(np.int64) + 1
     cb = np.floor((b - lo) / r).astype(np.int64) + 1
     dims = tuple(int(v) for v in np.maximum(ca.max(0), cb.max(0)) + 2)
     kb = np.ravel_multi_index(cb.T, dims)
-    order = np.argsort(kb)
+    order = np.argsort(kb, kind="stable")
     kb = kb[order]
-    best = np.inf
     for off in np.ndindex(*(3,) * a.shape[1]):
         k = np.ravel_multi_index((ca + np.asarray(off) - 1).T, dims)
         s, e = np.searchsorted(kb, k, "left"), np.searchsorted(kb, k, "right")
         n = e - s
-        if not n.any():
-            continue
-        i = np.repeat(np.arange(len(a)), n)
-        j = order[np.repeat(s, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
-        best = min(best, float(np.min(np.linalg.norm(a[i] - b[j], axis=1))))
+        if n.any():
+            i = np.repeat(np.arange(len(a)), n)
+            yield i, order[np.repeat(s, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
+
+
+def _min_distance(a, b, r: float):
+    """The smallest distance |a_i - b_j| below ``r`` between two point sets, or None when
+    no pair is that close (:func:`_cell_pairs`)."""
+    if not len(a) or not len(b):
+        return None
+    best = min((float(np.min(np.linalg.norm(a[i] - b[j], axis=1)))
+                for i, j in _cell_pairs(a, b, r)), default=np.inf)
     return best if best < r else None
 
 
@@ -1224,37 +1228,18 @@ def _check_particles(x, blocks, dim, lo, hi, periodic, dx_ref, file, ghosts=()):
 def _overlapping_fluid(blocks, dim):
     """(block a, block b, position, r) for the first two particles of different fluid
     blocks closer than r = half the finest fluid dx, or None.  Blocks that only touch are
-    (dx_a + dx_b)/2 apart; overlapping lattices come closer.  A cell hash of size r: a
-    pair within r lies in the same or adjacent cells."""
-    import itertools
+    (dx_a + dx_b)/2 apart; overlapping lattices come closer (:func:`_cell_pairs`)."""
     fl = [(i, b) for i, b in enumerate(blocks) if b.kind == 0]
     if len(fl) < 2:
         return None
     x = np.concatenate([b.x for _, b in fl])
     bid = np.concatenate([np.full(len(b.x), i) for i, b in fl])
     r = 0.5 * min(b.dx for _, b in fl)
-    cell = np.floor((x - x.min(axis=0)) / r).astype(np.int64) + 1
-    ext = cell.max(axis=0) + 2
-
-    def enc(c):
-        k = np.zeros(len(c), np.int64)
-        for a in range(dim):
-            k = k * ext[a] + c[:, a]
-        return k
-
-    key = enc(cell)
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    for off in itertools.product((-1, 0, 1), repeat=dim):
-        kq = enc(cell + np.asarray(off))
-        lo, hi = np.searchsorted(ks, kq, "left"), np.searchsorted(ks, kq, "right")
-        for w in range(int((hi - lo).max(initial=0))):
-            q = np.flatnonzero(lo + w < hi)
-            j = order[lo[q] + w]
-            close = (bid[q] != bid[j]) & (np.linalg.norm(x[q] - x[j], axis=1) < r)
-            if close.any():
-                k, m = q[close][0], j[close][0]
-                return (int(min(bid[k], bid[m])), int(max(bid[k], bid[m])), x[k], r)
+    for q, j in _cell_pairs(x, x, r):
+        close = (bid[q] != bid[j]) & (np.linalg.norm(x[q] - x[j], axis=1) < r)
+        if close.any():
+            k, m = q[close][0], j[close][0]
+            return (int(min(bid[k], bid[m])), int(max(bid[k], bid[m])), x[k], r)
     return None
 
 
