@@ -443,7 +443,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if int(flags):
             raise CalibrationError(f"the twin run tripped guard flags {int(flags)} "
                                    f"({describe_flags(int(flags))}): its reference would be "
-                                   f"that failed run's output", file=file, key="reference.twin")
+                                   f"that failed run's output{_guard_advice(int(flags))}",
+                                   file=file, key="reference.twin")
         values_ref = np.asarray(ref)
     elif src == "riemann":
         rs = rtab["riemann"]
@@ -595,3 +596,17 @@ def _observable(kind, fields, cfg, where, otab, model, file):
           for k in ("floor", "band", "softness", "tau", "penalty", "origin") if k in otab}
     return observables.front(cfg, where, state=model.scene.state, **kw)
 
+
+def _guard_advice(flags: int) -> str:
+    """What to change where a fit's run trips a guard that ``jaxsph run`` would have
+    handled: the run is traced once, with its neighbour blocks and list capacity fixed."""
+    from jaxsph.simulate import OVERFLOW, SKIN
+    tips = []
+    if flags & SKIN:
+        tips.append("a fit's run keeps its neighbour blocks (jaxsph run would shorten "
+                    "them): set a smaller sph.rebuild_every or a larger sph.skin in "
+                    "[case] set")
+    if flags & OVERFLOW:
+        tips.append("a fit's run keeps the list capacity it starts with (1.5x the initial "
+                    "need), and this flow needs more")
+    return "; " + "; ".join(tips) if tips else ""

@@ -572,6 +572,22 @@ def test_a_fit_stopped_by_guard_flags_names_the_iterate_that_tripped_them(tmp_pa
         assert f.attrs["failed_a"] == pytest.approx(a) and f.attrs["failed_flags"] == 2
 
 
+def test_a_twin_that_outruns_the_skin_is_refused_with_what_to_change(tmp_path, capsys):
+    """A = 3 throws the Taylor-Green particles past half the skin within a block. jaxsph
+    run would shorten its blocks; a fit's run is traced with them fixed, so the refusal
+    now says which setting to change (it gave only the flag's name)."""
+    case = os.path.join(ROOT, "cases", "calibrate_tg_initial_velocity.toml")
+    text = open(case).read().replace('file = "taylor_green_2d.toml"',
+                                     f'file = "{ROOT}/cases/taylor_green_2d.toml"')
+    f = tmp_path / "c.toml"
+    f.write_text(text.replace("twin = { A = 0.1 }", "twin = { A = 3.0 }")
+                 .replace("lower = -0.5, upper = 0.5", "lower = -5.0, upper = 5.0"))
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f))
+    assert rc == 2 and "reference.twin: the twin run tripped guard flags 4 (particle moved " \
+                       "more than half the skin within a block)" in err, err
+    assert "set a smaller sph.rebuild_every or a larger sph.skin in [case] set" in err
+
+
 def test_a_start_that_rounds_onto_its_bound_is_refused():
     """A start 1e-9 (relative) below the upper bound 4: d theta/dz ~ 1e-9, so the fit could
     not move it; in float32 (a process of its own) 3.9999999 even rounds onto the bound,
