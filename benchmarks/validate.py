@@ -36,7 +36,7 @@ jax.config.update("jax_enable_x64", True)  # float64 cases; float32 cases cast t
 
 from jaxsph import exact, validation  # noqa: E402
 from jaxsph.kernels import get as get_kernel  # noqa: E402
-from jaxsph.scene import load, loads  # noqa: E402
+from jaxsph.scene import SceneError, load, loads  # noqa: E402
 from jaxsph.simulate import Simulation, SimulationError  # noqa: E402
 
 
@@ -411,7 +411,13 @@ def boundaries(quick, out):
     gaps = (0.5, 1.0, 2.0) if quick else (0.5, 1.0, 1.5, 2.0)  # whole lattices of dx/2
     for wall in ("dummy_adami", "repulsive"):
         for gap in gaps:
-            sc = tank_scene(wall, t_end, gap)
+            try:
+                sc = tank_scene(wall, t_end, gap)
+            except SceneError as e:  # r0 = dx past a first row 0.5 dx off: refused
+                rows.append(row(f"gap:{wall}", "-", f"gap {gap} dx: scene",
+                                str(e).split(": ", 2)[-1].split(": the force")[0], None,
+                                None, None))
+                continue
             # a study of wrong gaps: how far the fluid falls, which the time-step re-check
             # would stop first (the falling fluid's speed raises the viscous term)
             frames, wall_s, err = run(sc, check_dt=False)
