@@ -45,15 +45,25 @@ def cutoff(cfg) -> float:
 
 def cell_box(cfg) -> np.ndarray:
     """The box jax-md's cell list sees: the domain, with a margin of one cut-off on
-    free axes so particles that leave the domain a little keep their own cells."""
+    free axes so particles that leave the domain a little keep their own cells, and
+    further where the scene's fixed wall particles reach (``cfg.cells_lo``/``cells_hi``:
+    jax-md folds a position outside the box onto the cells across it, which then fill
+    up)."""
     rc = cutoff(cfg)
-    return np.array([(h - l) + (0.0 if p else 2.0 * rc)
-                     for l, h, p in zip(cfg.lo, cfg.hi, cfg.periodic)], dtype=np.float64)
+    box = np.array([(h - l) + (0.0 if p else 2.0 * rc)
+                    for l, h, p in zip(cfg.lo, cfg.hi, cfg.periodic)], dtype=np.float64)
+    if cfg.cells_lo:
+        end = np.maximum(np.array(cfg.hi) + rc, cfg.cells_hi)
+        box = np.where(np.asarray(cfg.periodic), box, end - cell_origin(cfg))
+    return box
 
 
 def cell_origin(cfg) -> np.ndarray:
     rc = cutoff(cfg)
-    return np.array([l - (0.0 if p else rc) for l, p in zip(cfg.lo, cfg.periodic)])
+    o = np.array([l - (0.0 if p else rc) for l, p in zip(cfg.lo, cfg.periodic)])
+    if cfg.cells_lo:
+        o = np.where(np.asarray(cfg.periodic), o, np.minimum(o, cfg.cells_lo))
+    return o
 
 
 def uses_cell_list(cfg) -> bool:
@@ -161,7 +171,8 @@ def search_config(cfg):
     list format), in a Config whose other fields are the defaults."""
     return type(cfg)(dim=cfg.dim, lo=cfg.lo, hi=cfg.hi, periodic=cfg.periodic, dx=cfg.dx,
                      h_max=cfg.h_max, kernel=cfg.kernel, skin=cfg.skin,
-                     neighbour_format=cfg.neighbour_format, dtype=cfg.dtype)
+                     neighbour_format=cfg.neighbour_format, dtype=cfg.dtype,
+                     cells_lo=cfg.cells_lo, cells_hi=cfg.cells_hi)
 
 
 @functools.lru_cache(maxsize=64)

@@ -1031,41 +1031,28 @@ def _support_below_spacing(blocks, kappa, h_factor, dx_ref, smoothing):
     return None
 
 
-def _check_walls_in_cells(cfg, x, blocks, blocks_raw, file):
-    """Refuse wall particles outside the cell list's box (the domain plus one cut-off on
-    each free axis, :func:`jaxsph.neighbours.cell_box`).  jax-md folds a position
-    outside that box onto the cells across it: the pairs stay right, but those cells
-    fill up and every particle's candidates with them (``layers = 100`` on the 2D dam
-    break: 42,800 particles, 9 GB and 50 s to allocate the list).  A fluid particle
-    that far out stops the run (LEFT_DOMAIN); a wall is fixed, so its file is wrong."""
-    from .neighbours import cell_box, cell_origin, cutoff, uses_cell_list
-    if cfg.dim == 1 or not uses_cell_list(cfg):
-        return  # all pairs: nothing folds
-    lo = cell_origin(cfg)
-    hi = lo + cell_box(cfg)
+def _cells_for_walls(cfg, x, kind):
+    """``cfg`` with its neighbour cells widened (``cells_lo``/``cells_hi``) to hold the
+    fixed wall particles that stand more than one cut-off outside the domain on a free
+    axis (a thick frame, a wall block beyond [domain]), with half a cut-off to spare.
+    jax-md folds a position outside the cell box onto the cells across it: the pairs
+    stay right, but those cells fill up and every particle's candidates with them
+    (``layers = 100`` on the 2D dam break: 42,800 particles, 9 GB and 50 s to allocate
+    the list, against 0.6 GB and 6.5 s in a domain that holds the wall)."""
+    from .neighbours import cell_box, cell_origin, cutoff
+    walls = x[np.asarray(kind) != 0]
+    if cfg.dim == 1 or not len(walls):
+        return cfg  # 1D: all pairs, nothing folds
+    rc = cutoff(cfg)
+    lo, hi = cell_origin(cfg), cell_origin(cfg) + cell_box(cfg)
     free = ~np.asarray(cfg.periodic)
-    beyond = np.maximum(lo - x, x - hi) * free  # > 0: outside on a free axis
-    start = 0
-    for i, b in enumerate(blocks):
-        end = start + len(b.x)
-        if b.kind != 0 and len(b.x) and np.max(beyond[start:end]) > 0:
-            worst = np.unravel_index(np.argmax(beyond[start:end]), beyond[start:end].shape)
-            a, depth = int(worst[1]), float(np.max(beyond[start:end])) + cutoff(cfg)
-            frame = "layers" in blocks_raw[i] or blocks_raw[i].get("shape") == "frame"
-            if frame:
-                # each row fewer brings the outer rows dx closer
-                most = b.layers - math.ceil(float(np.max(beyond[start:end])) / b.dx - 1e-9)
-                rows = f"use layers <= {most} (it has {b.layers})"
-            else:
-                rows = "make the block thinner"
-            raise SceneError(
-                f"block[{i}] ({b.name!r}): wall particles lie {depth:.4g} outside the "
-                f"domain on axis {a}, past the one neighbour cut-off ({cutoff(cfg):.4g}) "
-                f"the cell list covers beyond it; there they would crowd the cells "
-                f"across the box (time and memory). Rows farther than kappa h from the "
-                f"fluid never meet it: {rows}, or widen [domain] to hold the wall",
-                file=file, key=f"block[{i}]" + (".layers" if frame else ""))
-        start = end
+    w_lo, w_hi = walls.min(0), walls.max(0)
+    if not np.any(free & ((w_lo < lo) | (w_hi >= hi))):
+        return cfg
+    c_lo = np.where(free, np.minimum(lo, w_lo - 0.5 * rc), lo)
+    c_hi = np.where(free, np.maximum(hi, w_hi + 0.5 * rc), hi)
+    return cfg.replace(cells_lo=tuple(float(v) for v in c_lo),
+                       cells_hi=tuple(float(v) for v in c_hi))
 
 
 def _hydrostatic_gravity(g, gravity, dim, i, file):
@@ -1331,6 +1318,7 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                  newton_iterations=newton, has_walls=has_walls, walls=tuple(models),
                  ghosts=tuple(ghosts), no_go=no_go, repulsion_powers=tuple(powers),
                  shifting=shift_form)
+    cfg = _cells_for_walls(cfg, x, kind)
     from .neighbours import cell_box, cutoff
     cells = float(np.prod(np.maximum(1.0, cell_box(cfg) / cutoff(cfg))))
     if dim > 1 and cells > MAX_CELLS:  # the cell list would not fit in memory
@@ -1339,7 +1327,6 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                          f"{MAX_CELLS:.0e}: h is too small for the domain, or the domain too "
                          f"large (check sph.h_factor, sph.dx and [domain])", file=file,
                          key="domain")
-    _check_walls_in_cells(cfg, x, blocks, raw.get("block", []), file)
     from .simulate import check_h_factor
     why = check_h_factor(h_factor, cfg)  # a Simulation would refuse it: so do info and run
     if why:

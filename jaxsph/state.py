@@ -188,6 +188,10 @@ class Config:
       shifting: the particle-shifting form, 'lind' or 'sun' (:mod:`jaxsph.shifting`).
       density_range: (rho_min, rho_max) a fluid particle's density must stay within
         (a guard flag, see :mod:`jaxsph.simulate`); () for no bound beyond rho > 0.
+      cells_lo, cells_hi: per axis, how far the neighbour cells must reach to hold the
+        fixed wall particles (half a cut-off beyond the outermost), where they stand
+        more than one cut-off outside the domain (:func:`jaxsph.neighbours.cell_box`);
+        () where none does.
     """
 
     dim: int
@@ -219,6 +223,8 @@ class Config:
     repulsion_powers: tuple = (12, 4)
     shifting: str = "lind"
     density_range: tuple = ()
+    cells_lo: tuple = ()
+    cells_hi: tuple = ()
 
     @property
     def box(self) -> tuple:

@@ -248,28 +248,45 @@ def test_a_particle_through_a_wall_stops_the_run_with_its_index():
      r"ghost\[0\].velocity: a free-slip wall exerts no tangential stress"),
     ('[[block]]\nkind = "wall"\nlo = [0.41, 0.0]\nhi = [0.51, 0.3]\ndx = 0.05\ndensity = 1.0',
      r"block\[0\]: \d+ fluid particle\(s\) inside a wall"),
-    # rows past the domain's one cut-off of cells crowd the cells across the box: with
-    # layers = 100 on the dam break, 42,800 particles took 9 GB and 50 s to allocate
-    (FRAME.format(layers=8, extra=""), r"block\[1\].layers: block\[1\] \('block1'\): wall "
-     r"particles lie 0.275 outside the domain on axis 0, past the one neighbour cut-off "
-     r"\(0.1495\).*use layers <= 5 \(it has 8\)"),
-    ('[[block]]\nkind = "wall"\nlo = [-0.4, 0.0]\nhi = [-0.1, 0.8]\ndx = 0.05\ndensity = 1.0',
-     r"block\[1\]: block\[1\] \('block1'\): wall particles lie 0.275 outside.*make the block "
-     r"thinner, or widen \[domain\]"),
 ])
 def test_bad_walls(walls_text, match):
     with pytest.raises(SceneError, match=match):
         loads(TANK.format(effects="", vy=0.0, walls=walls_text), file="walls.toml")
 
 
-def test_the_most_layers_the_refusal_names_load():
-    """layers <= 5, as the message above says: the outer rows stay in the cells' box."""
-    sc = loads(TANK.format(effects="", vy=0.0, walls=FRAME.format(layers=5, extra="")),
-               file="walls.toml")
-    assert float(sc.state.x[:, 0].min()) == pytest.approx(-0.225)
-    with pytest.raises(SceneError, match=r"use layers <= 5 \(it has 6\)"):
-        loads(TANK.format(effects="", vy=0.0, walls=FRAME.format(layers=6, extra="")),
-              file="walls.toml")
+BOX_BEYOND = ('[[block]]\nkind = "wall"\nlo = [-0.4, 0.0]\nhi = [-0.1, 0.8]\ndx = 0.05\n'
+              'density = 1.0')
+
+
+@pytest.mark.parametrize("walls_text", [FRAME.format(layers=8, extra=""), BOX_BEYOND],
+                         ids=["frame_8_layers", "box_beyond_the_domain"])
+def test_walls_beyond_the_domains_margin_get_cells_of_their_own(walls_text):
+    """Wall particles 0.275 outside the domain, past the one cut-off (0.1495) of cells
+    beyond it: jax-md folded them onto the cells across the box, which filled up
+    (layers = 100 on the dam break: 9 GB and 50 s to allocate). The cells now reach
+    them: every particle is inside the cell box, a cell holds no more than a lattice's
+    share, and the list has exactly the pairs within its radius."""
+    sc = loads(TANK.format(effects="", vy=0.0, walls=walls_text), file="walls.toml")
+    assert sc.cfg.cells_lo
+    search = neighbours.make(sc.cfg, warn=False)
+    xs = np.asarray(search.shift(sc.state.x))
+    assert np.all(xs >= 0) and np.all(xs < neighbours.cell_box(sc.cfg))
+    with neighbours.quiet():
+        nb = search.allocate(sc.state.x)
+    # a cell of the box holds at most a lattice's share of the dx = 0.05 particles
+    box = neighbours.cell_box(sc.cfg)
+    cell = box / np.floor(box / neighbours.cutoff(sc.cfg))
+    assert nb.cell_list_capacity <= int(np.prod(np.floor(cell / 0.05) + 1) * 1.25)
+    x, n = np.asarray(sc.state.x, np.float64), sc.state.n
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    r = get_kernel(sc.cfg.kernel).kappa * sc.cfg.h_max + sc.cfg.skin
+    idx = np.asarray(nb.idx)
+    got = np.zeros((n, n), bool)
+    rows = np.repeat(np.arange(n), idx.shape[1])
+    keep = idx.ravel() < n
+    got[rows[keep], idx.ravel()[keep]] = True
+    clear = np.abs(d - r) > 1e-5 * r  # pairs on the radius itself: float32 decides
+    np.testing.assert_array_equal(got[clear], ((d < r) & ~np.eye(n, dtype=bool))[clear])
 
 
 def test_a_cut_off_far_below_the_domain_is_refused_before_it_fills_the_memory():
