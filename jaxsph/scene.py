@@ -530,6 +530,10 @@ def _build(raw: dict, file: str) -> Scene:
         m_all = np.concatenate([b.rho * b.dx**dim for b in blocks])
         rho_all = np.concatenate([b.rho for b in blocks])
         h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
+    # before anything measures distances at kappa h (the repulsive gap below)
+    lone = _support_below_spacing(blocks, _kernel_kappa(kernel), h_factor, dx_ref, smoothing)
+    if lone:
+        raise SceneError(lone, file=file, key="sph.h_factor")
     repulsive = any(b.model is not None and b.model.type == "repulsive" for b in blocks) or \
         any(g.repulsive for g in ghosts)
     rep_t = _Table(raw.get("repulsion", {}), "repulsion", file)
@@ -638,9 +642,6 @@ def _build(raw: dict, file: str) -> Scene:
 
     from .kernels import get as get_kernel
     kappa = get_kernel(kernel).kappa
-    lone = _support_below_spacing(blocks, kappa, h_factor, dx_ref, smoothing)
-    if lone:
-        raise SceneError(lone, file=file, key="sph.h_factor")
     thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
     if thin:
         i, b, reach, need = thin

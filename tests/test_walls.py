@@ -291,12 +291,19 @@ def test_walls_beyond_the_domains_margin_get_cells_of_their_own(walls_text):
 
 def test_a_cut_off_far_below_the_domain_is_refused_before_it_fills_the_memory():
     """h_factor 1e-4 (a typo for 1.3) asked for a 1.9e9-cell list: out of memory, with a
-    traceback; h_factor 1e-30 a jax-md ValueError. Both are refused at load."""
+    traceback; h_factor 1e-30 a jax-md ValueError. Both are refused at load: their
+    support does not reach a neighbour. A domain of 1e5 x 1e5 around a small block, at a
+    sound h, would need 4e11 cells: refused too."""
     for hf in (1e-4, 1e-30):
-        with pytest.raises(SceneError, match=r"domain: the domain spans .* cells of the "
-                                             r"neighbour cut-off"):
+        with pytest.raises(SceneError, match=r"sph.h_factor: h_factor .* gives a kernel "
+                                             r"support kappa h = .*, no more than"):
             loads(TANK.format(effects="", vy=0.0, walls="").replace(
                 '[sph]\n', f'[sph]\nh_factor = {hf}\n'), file="walls.toml")
+    with pytest.raises(SceneError, match=r"domain: the domain spans .* cells of the "
+                                         r"neighbour cut-off"):
+        loads(TANK.format(effects="", vy=0.0, walls="").replace(
+            "hi = [1.1, 1.0]", "hi = [1e5, 1e5]").replace("[scene]\n", '[scene]\ndtype = "float64"\n'),
+            file="walls.toml")
 
 
 def test_fluid_blocks_have_no_boundary_model():
