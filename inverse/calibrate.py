@@ -250,9 +250,11 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
             failed = dict(iteration=k, loss=loss, grad_norm=gnorm, flags=int(flags),
                           **theta)
             at = ", ".join(f"{n} = {v:.6g}" for n, v in theta.items())
+            from jaxsph.simulate import H_RANGE
+            where = (" (a run of the case with these values stops with the step, time "
+                     "and particles)" if int(flags) & ~H_RANGE else "")
             log(f"calibrate: {'; '.join(bad)} at iteration {k} ({at}); keeping the best "
-                f"iterate before it (a run of the case with these values stops with the "
-                f"step, time and particles)")
+                f"iterate before it{where}")
             break
         history.append(dict(iteration=k, loss=loss, grad_norm=gnorm, **theta))
         if best is None or loss < best[1]:

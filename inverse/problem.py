@@ -255,7 +255,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     ptab = raw.get("parameters")
     if not ptab:
         raise CalibrationError("no parameters to fit", file=file, key="parameters")
-    theta0, bounds, tr, perturb = {}, {}, {}, {}
+    theta0, bounds, tr, perturb, given_lower = {}, {}, {}, {}, {}
     coords = {n: np.asarray(st0.x)[:, k] for k, n in enumerate("xyz"[:cfg.dim])}
     fluid = np.asarray(st0.kind) == 0
     for name, spec in ptab.items():
@@ -269,6 +269,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                                    f"perturbation)", file=file, key=key)
         init = spec.get("initial", float(getattr(prm0, name)) if name in PARAM_NAMES else 0.0)
         lo, hi = spec.get("lower"), spec.get("upper")
+        given_lower[name] = lo
         for b, bn in ((lo, "lower"), (hi, "upper"), (init, "initial")):
             if b is not None and not isinstance(b, (int, float)):
                 raise CalibrationError(f"{bn} must be a number, got {b!r}", file=file, key=key)
@@ -306,7 +307,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         # requires); wall_r0: not past the list's reach
         if name not in theta0 or name in perturb:
             continue
-        for label, v in (("initial", theta0[name]), ("upper", bounds[name][1])):
+        for label, v in (("initial", theta0[name]), ("upper", bounds[name][1]),
+                         ("lower", given_lower.get(name))):  # (not the domain's floor)
             why = v is not None and model.scene.value_problem(name, float(v))
             if why:
                 raise CalibrationError(f"{label}: {why}", file=file, key=f"parameters.{name}")

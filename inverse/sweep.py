@@ -360,9 +360,11 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     for name in ("h_factor", "wall_r0"):  # h_factor, constant h: pairs beyond the cut-off
         # would be missing; variable h: a dummy wall thinner than kappa h, which the
         # scene file refuses; wall_r0: a force past the list's reach
-        why = name in values and sc.value_problem(name, float(np.max(values[name])))
-        if why:
-            raise SweepError(f"--param {why}")
+        # (the largest and the smallest: an h_factor whose support misses dx, too)
+        for v in ((np.max(values[name]), np.min(values[name])) if name in values else ()):
+            why = sc.value_problem(name, float(v))
+            if why:
+                raise SweepError(f"--param {why}")
     local = -(-m // nd)  # members per device
     batch = member_batch or member_batch_size(local, int(np.prod(nbrs.idx.shape)),
                                               devices[0].platform)
@@ -391,6 +393,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     compile_s = time.perf_counter() - t0
     say = log or (lambda msg: None)
     reallocations = 0
+    said_overflow = False  # the overflow that cannot be helped, said once
     # the clumping bound of a Simulation (guards.max_neighbour_growth, else the EOS's
     # default): the shared capacity grows to that many times the initial need and no
     # further; members that need more are flagged (the others run on)
@@ -427,14 +430,16 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             c1, nb1, f, fb, w, s = vframe(carry, nbb, prm_b, k * spf)
         f, fb = np.asarray(f), np.asarray(fb)
         cap = nbb.idx.shape[-1]
-        # only members clean until this frame decide a retry: one flagged before runs on
-        # as it is, and a non-finite one (NaN positions overflow any list) cannot be
-        # helped by a larger list; re-running the frame for either changed nothing
-        # (a NaN member re-ran a 30-step frame 8 times, 72 s, at an unchanged capacity)
-        fresh = (flags == 0) & ((f & NONFINITE) == 0)
-        grow = np.any(fresh & ((f & OVERFLOW) != 0))
-        if grow and reallocations < MAX_REALLOCATIONS and (
-                cap < ceiling or neighbours.cell_list_overflowed(nb1)):
+        # only members clean until this frame decide a retry (one flagged before runs on
+        # as it is), and a cell list that overflowed on a member gone non-finite does not:
+        # NaN positions fall into one cell, however much room it has (such a member
+        # re-ran a 30-step frame 8 times, 72 s, at an unchanged capacity)
+        nl_over, cl_over = (np.reshape(a, -1) for a in neighbours.overflow_masks(nb1))
+        clean = flags == 0
+        more_room = np.any(clean & nl_over) and cap < ceiling
+        more_cells = np.any(clean & cl_over & ((f & NONFINITE) == 0))
+        grow = more_room or more_cells
+        if grow and reallocations < MAX_REALLOCATIONS:
             # every member's list from the frame's start, 1.5x the capacity (at most the
             # ceiling) and the cells' room (a cell-list overflow is an overflow too);
             # then the frame again
@@ -447,15 +452,16 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
                     f"capacity {new_cap}" if new_cap != cap else
                     f"1.5x the cell lists' room (capacity {cap}, its ceiling)"))
             continue
-        if np.any(f & OVERFLOW) and not np.any(flags & OVERFLOW):  # said once
-            why = ("a non-finite state" if not grow else
+        if np.any(f & OVERFLOW) and not said_overflow:
+            said_overflow = True
+            why = (f"{reallocations} re-allocations (particles clumping?)" if grow else
                    f"the capacity {cap} is at its ceiling, {growth:g}x the initial need "
                    f"({need0}; guards.max_neighbour_growth) (particles clumping?)"
-                   if cap >= ceiling else f"{reallocations} re-allocations (particles "
-                   f"clumping?)")
+                   if np.any(clean & nl_over) else
+                   "a non-finite state or an earlier flag")
             say(f"sweep: neighbour lists overflow after {why}; the members concerned "
                 f"are flagged")
-        if np.any(fresh & ((f & SKIN) != 0)) and cfg.rebuild_every > 1:
+        if np.any(clean & ((f & SKIN) != 0)) and cfg.rebuild_every > 1:
             new_k = simulate.shorter_blocks(cfg.rebuild_every, spf)
             say(f"sweep: a particle moved more than skin/2 within a block of "
                 f"{cfg.rebuild_every} steps in frame {k + 1}; rebuilding the neighbour "

@@ -33,7 +33,7 @@ from .pairs import displacement_fn
 
 __all__ = ["NeighbourSearch", "cutoff", "make", "search_config", "with_capacity",
            "allocate_with_room", "uses_cell_list", "fit_capacity", "row_counts",
-           "overflow_kind", "cell_list_overflowed", "CAPACITY_STEP"]
+           "overflow_kind", "overflow_masks", "cell_list_overflowed", "CAPACITY_STEP"]
 
 #: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
 CAPACITY_STEP = 0.25
@@ -416,6 +416,15 @@ def cell_list_overflowed(nbrs) -> bool:
     """Did the cell list behind ``nbrs`` (one list, or a batch of them) run out of room?"""
     code = np.asarray(nbrs.error.code)
     return bool(np.any(code & int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)))
+
+
+def overflow_masks(nbrs) -> tuple[np.ndarray, np.ndarray]:
+    """(neighbour list overflowed, cell list overflowed), per list of a batch (shape of
+    the batch; () for one list)."""
+    code = np.asarray(nbrs.error.code)
+    pec = partition.PartitionErrorCode
+    return ((code & int(pec.NEIGHBOR_LIST_OVERFLOW)) != 0,
+            (code & int(pec.CELL_LIST_OVERFLOW)) != 0)
 
 
 def overflow_kind(nbrs) -> str:

@@ -208,9 +208,11 @@ class Scene:
 
     def value_problem(self, name: str, value: float) -> str | None:
         """Why this scene cannot run with the constant ``name`` at ``value`` (a sweep
-        member, a fit's start, upper bound or twin), as its file would refuse it, or
-        None: h_factor (:meth:`h_factor_problem`), or a repulsive wall_r0 beyond kappa
-        h_max, past which the neighbour list has no pairs."""
+        member, a fit's start, bounds or twin), or None: h_factor as its file would refuse
+        it (:meth:`h_factor_problem`), or a repulsive wall_r0 beyond kappa h_max, past
+        which the neighbour list has no pairs.  (An r0 past the first fluid row, which the
+        file refuses too, is left to run: it kicks the row off the wall, which the run's
+        guards report; a sweep may study that.)"""
         if name == "h_factor":
             return self.h_factor_problem(value)
         if name == "wall_r0":

@@ -395,6 +395,9 @@ TG_BAD = [
      "h_factor 1.4 gives h = 0.14, above the h_max 0.13"),
     ('[parameters]\nh_factor = { initial = 1.2, lower = 1.0, upper = 1.6 }',
      "parameters.h_factor: upper: h_factor 1.6"),
+    # a lower bound whose kernel support misses dx: the fit could reach it (unchecked)
+    ('[parameters]\nh_factor = { initial = 1.2, lower = 0.3, upper = 1.3 }',
+     "parameters.h_factor: lower: h_factor 0.3 gives a kernel support kappa h = 0.09"),
     # a 1D grid in 2D used to be paired into n/2 points (x, y) without a word
     ('[parameters]\nh_factor = { initial = 1.2 }\n[reference]\ntwin = { h_factor = 1.25 }\n'
      '[observable]\nfield = "vx"\npoints = { lo = 0.1, hi = 0.9, n = 10 }',
@@ -406,7 +409,7 @@ TG_BAD = [
                          ids=["name", "bounds", "csv", "unread", "negative_lower",
                               "negative_initial", "initial_on_limit", "front_1d", "h_walls", "twin_h_walls",
                               "h_initial",
-                              "h_upper", "grid_2d", "key_typo", "bound_typo", "output_typo",
+                              "h_upper", "h_lower_support", "grid_2d", "key_typo", "bound_typo", "output_typo",
                               "twin_unread", "twin_negative", "vy_in_1d", "probe_points",
                               "huber_delta", "l2_delta"])
 def test_bad_calibration_file_one_line_exit_2(tmp_path, capsys, body, message):

@@ -181,6 +181,14 @@ def test_an_h_factor_beyond_the_cut_off_is_refused():
 SOD = os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml")
 
 
+def test_an_h_factor_whose_support_misses_dx_is_refused():
+    """The smallest member counts too: h_factor 0.3 (kappa h = 0.6 dx, no neighbour) beside
+    1.3 ran with each SPH sum holding the particle alone (only the largest was checked)."""
+    sc = load(TG, ["block.0.dx=0.1"], t_end=0.002)
+    with pytest.raises(sweep.SweepError, match=r"--param h_factor 0.3 gives a kernel support"):
+        sweep.run_sweep(sc, {"h_factor": np.array([0.3, 1.3])}, keep_frames=False)
+
+
 def test_an_h_factor_its_dummy_walls_cannot_hold_is_refused():
     """Variable h: the tube's 4-row end walls fill kappa h_factor dx up to h_factor 2.0;
     the scene file refuses 2.2, and a sweep member or a fit's bound at 2.2 is refused the
@@ -495,19 +503,22 @@ def test_each_member_is_dated_where_a_single_run_stops():
 
 
 def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
-    """c0 = 100 runs at the dt of c0 = 10 (7x its limit) and goes NaN; NaN positions
-    overflow every list. The sweep re-ran the frame 8 times for it (72 s for 30 steps,
-    six times at an unchanged capacity) and exited 0; now the member is flagged from its
-    first bad step, the other runs on, and the exit status is 1."""
+    """c0 = 100 runs at the dt of c0 = 10 (7x its limit), crowds and goes NaN; NaN
+    positions overflow any cell list. The sweep re-ran the frame 8 times for it (72 s for
+    30 steps, six times at an unchanged capacity, for the NaN member's cell list) and
+    exited 0. Now its list grows while it crowds, up to the ceiling (as a single run's
+    would), never again at the ceiling; the member is flagged from its first bad step,
+    the other runs on, and the exit status is 1."""
     case = os.path.join(ROOT, "cases", "tensile_instability_2d.toml")
     out = tmp_path / "s.h5"
     rc, table, err = jaxsph_main(capsys, "sweep", case, "--t-end", "0.03", "--set",
                                  "block.0.dx=0.04", "--set", "time.output_every=0.03",
                                  "--param", "c0=10,100", "--out", str(out))
-    assert rc == 1 and "running it again" not in err, err
+    assert rc == 1 and "cell lists' room (capacity" not in err, err
     assert "1 of 2 member(s) flagged (1)" in err
     with h5py.File(out) as f:
-        assert f.attrs["reallocations"] == 0
+        # 30 -> 45 -> 68 -> 96, the ceiling: 4x the initial need (24)
+        assert f.attrs["reallocations"] <= 3 and f.attrs["capacity"] <= 4 * 24
         step, t, flags = f["first_flagged_step"][:], f["first_flagged_time"][:], f["flags"][:]
         assert step[0] == -1 and np.isnan(t[0]) and flags[0] == 0
         assert 0 < step[1] <= 30 and flags[1] & 2  # NONFINITE
