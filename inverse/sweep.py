@@ -428,14 +428,16 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     while k < sc.n_frames:
         with neighbours.quiet():
             c1, nb1, f, fb, w, s = vframe(carry, nbb, prm_b, k * spf)
-        f, fb = np.asarray(f), np.asarray(fb)
+        f = np.asarray(f)  # (the rest is read back only where a member is flagged)
         cap = nbb.idx.shape[-1]
         # only members clean until this frame decide a retry (one flagged before runs on
         # as it is), and a cell list that overflowed on a member gone non-finite does not:
         # NaN positions fall into one cell, however much room it has (such a member
         # re-ran a 30-step frame 8 times, 72 s, at an unchanged capacity)
-        nl_over, cl_over = (np.reshape(a, -1) for a in neighbours.overflow_masks(nb1))
         clean = flags == 0
+        nl_over = cl_over = np.zeros(mp, bool)
+        if np.any(f & OVERFLOW):
+            nl_over, cl_over = (np.reshape(a, -1) for a in neighbours.overflow_masks(nb1))
         more_room = np.any(clean & nl_over) and cap < ceiling
         more_cells = np.any(clean & cl_over & ((f & NONFINITE) == 0))
         grow = more_room or more_cells
@@ -470,7 +472,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             search, nbb, vframe = rebuilt(cfg, mult, cap)
             continue
         carry, nbb = c1, nb1
-        first_bad = np.where((first_bad < 0) & (fb >= 0), fb, first_bad)
+        if np.any(f):
+            fb = np.asarray(fb)
+            first_bad = np.where((first_bad < 0) & (fb >= 0), fb, first_bad)
         flags |= f
         dt_ratio = np.maximum(dt_ratio, _dt_ratios(carry, prm_b, dt, m, cfg))
         wall |= np.asarray(w)
