@@ -49,8 +49,9 @@ OVERFLOW, NONFINITE, SKIN, H_RANGE, CROSSING, RHO_RANGE, NEGATIVE_U, LEFT_DOMAIN
 FLAGS = {OVERFLOW: "neighbour-list overflow",
          NONFINITE: "non-finite value or non-positive density",
          SKIN: "particle moved more than half the skin within a block",
-         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off), or "
-                  "a repulsive wall's r0 beyond kappa h_max",
+         H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off) or "
+                  "h_factor at most 1/kappa (kappa h within dx: no neighbour), or a "
+                  "repulsive wall's r0 beyond kappa h_max",
          CROSSING: "fluid particle crossed a wall",
          RHO_RANGE: "fluid density outside the scene's guards.density_range",
          NEGATIVE_U: "negative internal energy",
@@ -121,11 +122,14 @@ def h_factor_limit(cfg: Config):
 
 def _param_flags(params: Params, cfg: Config):
     """H_RANGE when a constant h = h_factor dx is above the h_max the list was built for
-    (pairs between kappa h_max and kappa h would be missing), or when repulsive wall
+    (pairs between kappa h_max and kappa h would be missing), when kappa h_factor <= 1
+    (no neighbour within the support), or when repulsive wall
     particles' r0 is beyond kappa h_max (the force would stop at the list's reach): a
     sweep or a fit can set either."""
-    out = jnp.zeros((), bool)
     limit = h_factor_limit(cfg)
+    # kappa h_factor <= 1: the support stops within the coarsest block's spacing, so each
+    # SPH sum holds the particle alone (a scene file refuses it; a fit may reach it)
+    out = kernels.get(cfg.kernel).kappa * params.h_factor <= 1.0 + 1e-9
     if limit is not None:
         out = out | (params.h_factor > limit * (1.0 + 1e-6))
     if walls.repulsive_codes(cfg):
@@ -136,6 +140,11 @@ def _param_flags(params: Params, cfg: Config):
 
 def check_h_factor(h_factor, cfg: Config) -> str | None:
     """Why ``h_factor`` (a number) cannot run with ``cfg``'s neighbour cut-off, or None."""
+    kappa = kernels.get(cfg.kernel).kappa
+    if kappa * h_factor <= 1.0 + 1e-9:
+        return (f"h_factor {h_factor:.6g} puts the kernel support kappa h within the "
+                f"particle spacing (kappa = {kappa:g}): no particle would reach a "
+                f"neighbour; take h_factor well above 1/kappa = {1 / kappa:.3g}")
     limit = h_factor_limit(cfg)
     if limit is None or not h_factor > limit * (1.0 + 1e-6):
         return None

@@ -116,6 +116,16 @@ def test_constant_h_above_the_cut_offs_h_max_is_refused_or_flagged():
     assert int(flags) & H_RANGE
     _, flags = model.run(model.scene.state, model.scene.params)  # at the limit: clean
     assert int(flags) == 0
+    # the other end: kappa h_factor <= 1 (quintic spline, kappa 3) reaches no neighbour,
+    # every SPH sum the particle alone (a fit without a lower bound could go there)
+    lone = dataclasses.replace(sc.params, h_factor=jnp.asarray(0.33, jnp.float32))
+    with pytest.raises(SimulationError, match="no particle would reach a neighbour"):
+        Simulation(sc.cfg, sc.state, lone, t_frame=sc.t_frame, n_frames=1,
+                   steps_per_frame=sc.steps_per_frame)
+    for hf, flagged in ((0.33, True), (0.34, False)):
+        _, flags = model.run(model.scene.state, dataclasses.replace(
+            model.scene.params, h_factor=jnp.asarray(hf, jnp.float32)))
+        assert bool(int(flags) & H_RANGE) == flagged, hf
 
 
 def test_a_particle_too_fast_for_the_skin_is_named():
