@@ -464,6 +464,11 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             sides.append(tuple(_number(c, file, f"{key}.{side}") for c in v))
         gam = _number(rs.get("gamma", 1.4), file, f"{key}.gamma")
         x0 = _number(rs.get("x0", 0.0), file, f"{key}.x0")
+        xf = np.asarray(st0.x)[fluid, 0]
+        if not xf.min() < x0 < xf.max():  # one state everywhere: no Riemann problem
+            raise CalibrationError(f"x0 = {x0:g} is not inside the fluid ({xf.min():.4g} to "
+                                   f"{xf.max():.4g}): the exact solution would hold one "
+                                   f"state everywhere", file=file, key=f"{key}.x0")
         try:
             sol = riemann_sample(*sides, coords_ref[:, 0], model.scene.t_end, gamma=gam, x0=x0)
         except ValueError as e:  # e.g. rho or p <= 0, gamma <= 1

@@ -575,6 +575,19 @@ def test_a_fit_stopped_by_guard_flags_names_the_iterate_that_tripped_them(tmp_pa
         assert f.attrs["failed_a"] == pytest.approx(a) and f.attrs["failed_flags"] == 2
 
 
+def test_a_riemann_x0_outside_the_fluid_is_refused(tmp_path, capsys):
+    """x0 = 5 beyond the tube (-0.5 to 0.5) made the 'exact' reference one state
+    everywhere, and the fit ran against it."""
+    case = os.path.join(ROOT, "cases", "calibrate_sod_riemann.toml")
+    text = open(case).read().replace('file = "sod_shock_tube_1d.toml"',
+                                     f'file = "{ROOT}/cases/sod_shock_tube_1d.toml"')
+    assert "gamma = 1.4, x0 = 0.0 }" in text
+    f = tmp_path / "c.toml"
+    f.write_text(text.replace("gamma = 1.4, x0 = 0.0 }", "gamma = 1.4, x0 = 5.0 }"))
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f))
+    assert rc == 2 and "reference.riemann.x0: x0 = 5 is not inside the fluid" in err, err
+
+
 def test_a_twin_that_outruns_the_skin_is_refused_with_what_to_change(tmp_path, capsys):
     """A = 3 throws the Taylor-Green particles past half the skin within a block. jaxsph
     run would shorten its blocks; a fit's run is traced with them fixed, so the refusal
