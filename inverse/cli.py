@@ -192,15 +192,16 @@ def _sweep(args) -> int:
     if why:
         return _err(why)
     m = len(next(iter(values.values())))
-    log(f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} particles, "
-        f"{sc.n_frames} frames x {sc.steps_per_frame} steps -> {out}")
+    header = (f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} particles, "
+              f"{sc.n_frames} frames x {sc.steps_per_frame} steps -> {out}")
     # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
     # are written (a second signal abandons it at once)
     with stop_requests() as stops:
         try:
             r = sweep.run_sweep(sc, values, observable=args.observable,
                                 member_batch=args.member_batch, log=log,
-                                interrupted=lambda: bool(stops))
+                                interrupted=lambda: bool(stops),
+                                started=lambda: log(header))
         except sweep.SweepError as e:
             return _err(str(e))
         sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)

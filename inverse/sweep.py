@@ -333,7 +333,8 @@ def check_observable(observable: str, cfg) -> None:
 
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.25, devices=None, keep_frames: bool = True,
-              member_batch: int = 0, log=None, interrupted=None) -> SweepResult:
+              member_batch: int = 0, log=None, interrupted=None,
+              started=None) -> SweepResult:
     """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays).
 
     ``capacity_factor``: neighbour capacity over the initial occupancy (grown by 1.5x
@@ -341,7 +342,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     vmapped batch on each device (batches run one after another in the same compiled
     program); 0 picks :func:`member_batch_size`.  ``interrupted()`` is asked after every
     frame; when true the sweep ends there, with the frames done (``jaxsph sweep`` on
-    SIGINT / SIGTERM)."""
+    SIGINT / SIGTERM).  ``started()`` is called once the members are checked, before the
+    compilation (``jaxsph sweep`` prints its header there, not above a refusal)."""
     import time
     check_observable(observable, sc.cfg)
     if member_batch < 0:
@@ -365,6 +367,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             why = sc.value_problem(name, float(v))
             if why:
                 raise SweepError(f"--param {why}")
+    if started is not None:
+        started()
     local = -(-m // nd)  # members per device
     batch = member_batch or member_batch_size(local, int(np.prod(nbrs.idx.shape)),
                                               devices[0].platform)

@@ -165,6 +165,15 @@ def test_a_parameter_the_scene_does_not_read_is_refused():
         sweep.run_sweep(sc, {"mu": np.array([0.01, 0.02]), "alpha": np.array([0.5, 1.0])})
 
 
+def test_a_refused_sweep_prints_no_header(capsys):
+    """The refusal is the only line: the header ('jaxsph: sweep ...: 2 members ...') came
+    above it, as if the sweep had started."""
+    rc, _, err = jaxsph_main(capsys, "sweep", TG, "--param", "alpha=0.5,1", "--t-end", "0.02",
+                             "--set", "block.0.dx=0.1")
+    assert rc == 2 and len(err.strip().splitlines()) == 1, err
+    assert "alpha: not read by this scene's compiled step" in err
+
+
 def test_an_h_factor_beyond_the_cut_off_is_refused():
     """Constant h: the cut-off holds h_factor <= 1.3 for this scene (h_max_factor 1); 1.5
     would miss pairs, so the sweep stops before it runs, and says what to raise."""
