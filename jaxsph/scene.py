@@ -186,17 +186,18 @@ class Scene:
 
     def h_factor_problem(self, h_factor: float) -> str | None:
         """Why this scene cannot run with ``h_factor`` (a sweep member, a fit's start or
-        bound), as its file would refuse it, or None: a constant h above the h_max of
-        the neighbour cut-off, or (variable h) a dummy wall thinner than kappa h."""
+        bound), as its file would refuse it, or None: a kernel support within a fluid
+        block's dx, a constant h above the h_max of the neighbour cut-off, or (variable
+        h) a dummy wall thinner than kappa h."""
         from .kernels import get as get_kernel
         from .simulate import check_h_factor
+        lone = _support_below_spacing(self.blocks, get_kernel(self.cfg.kernel).kappa,
+                                      h_factor, self.cfg.dx, self.cfg.smoothing)
+        if lone:  # (the block and its dx: more than check_h_factor can say)
+            return lone
         why = check_h_factor(h_factor, self.cfg)
         if why:
             return why
-        lone = _support_below_spacing(self.blocks, get_kernel(self.cfg.kernel).kappa,
-                                      h_factor, self.cfg.dx, self.cfg.smoothing)
-        if lone:
-            return lone
         thin = _thin_dummy_wall(self.blocks, get_kernel(self.cfg.kernel).kappa,
                                 self.cfg.h_max, h_factor, self.cfg.smoothing)
         if thin:
