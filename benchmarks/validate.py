@@ -541,7 +541,8 @@ def _fmt(v):
 
 def table(rows, md=False):
     cols = ["case", "particles", "metric", "value", "tolerance", "passed", "wall_s", "note"]
-    body = [[_fmt(r[c]) if c != "wall_s" else f"{r[c]:.1f}" for c in cols] for r in rows]
+    body = [[_fmt(r[c]) if c != "wall_s" or r[c] is None else f"{r[c]:.1f}" for c in cols]
+            for r in rows]  # (a scene refused at load has no wall time)
     if md:
         out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         out += ["| " + " | ".join(b) + " |" for b in body]
