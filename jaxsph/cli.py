@@ -205,8 +205,8 @@ def entry():
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         code = 1
     except KeyboardInterrupt:
-        # Ctrl-C outside a run's own handling (loading the scene, compiling): it printed
-        # JAX's traceback; the run's frames, if any, are already closed in the file
+        # Ctrl-C before a run's own stop handling starts (loading the scene): it printed
+        # JAX's traceback
         print("jaxsph: interrupted (SIGINT)", file=sys.stderr)
         code = 130
     sys.exit(code)

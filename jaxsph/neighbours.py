@@ -33,7 +33,7 @@ from .pairs import displacement_fn
 
 __all__ = ["NeighbourSearch", "cutoff", "make", "search_config", "with_capacity",
            "allocate_with_room", "uses_cell_list", "fit_capacity", "row_counts",
-           "overflow_kind", "overflow_masks", "cell_list_overflowed", "CAPACITY_STEP"]
+           "overflow_kind", "overflow_masks", "CAPACITY_STEP"]
 
 #: capacities are rounded up to a multiple of this (per particle) so recompiles stay rare
 CAPACITY_STEP = 0.25
@@ -412,12 +412,6 @@ def row_counts(nbrs, n: int) -> np.ndarray:
     return np.bincount(idx[0][idx[0] < n], minlength=n)[:n]
 
 
-def cell_list_overflowed(nbrs) -> bool:
-    """Did the cell list behind ``nbrs`` (one list, or a batch of them) run out of room?"""
-    code = np.asarray(nbrs.error.code)
-    return bool(np.any(code & int(partition.PartitionErrorCode.CELL_LIST_OVERFLOW)))
-
-
 def overflow_masks(nbrs) -> tuple[np.ndarray, np.ndarray]:
     """(neighbour list overflowed, cell list overflowed), per list of a batch (shape of
     the batch; () for one list)."""
@@ -430,8 +424,6 @@ def overflow_masks(nbrs) -> tuple[np.ndarray, np.ndarray]:
 def overflow_kind(nbrs) -> str:
     """Which buffer of an overflowed list ran out: 'neighbour list', 'cell list' or both
     ('neighbour list and cell list'); '' when none did."""
-    code = int(np.asarray(nbrs.error.code))
-    pec = partition.PartitionErrorCode
-    kinds = [name for bit, name in ((pec.NEIGHBOR_LIST_OVERFLOW, "neighbour list"),
-                                    (pec.CELL_LIST_OVERFLOW, "cell list")) if code & bit]
+    kinds = [name for over, name in zip(overflow_masks(nbrs), ("neighbour list", "cell list"))
+             if over]
     return " and ".join(kinds)

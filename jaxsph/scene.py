@@ -189,17 +189,17 @@ class Scene:
         bound), as its file would refuse it, or None: a kernel support within a fluid
         block's dx, a constant h above the h_max of the neighbour cut-off, or (variable
         h) a dummy wall thinner than kappa h."""
-        from .kernels import get as get_kernel
         from .simulate import check_h_factor
-        lone = _support_below_spacing(self.blocks, get_kernel(self.cfg.kernel).kappa,
-                                      h_factor, self.cfg.dx, self.cfg.smoothing)
+        kappa = _kernel_kappa(self.cfg.kernel)
+        lone = _support_below_spacing(self.blocks, kappa, h_factor, self.cfg.dx,
+                                      self.cfg.smoothing)
         if lone:  # (the block and its dx: more than check_h_factor can say)
             return lone
         why = check_h_factor(h_factor, self.cfg)
         if why:
             return why
-        thin = _thin_dummy_wall(self.blocks, get_kernel(self.cfg.kernel).kappa,
-                                self.cfg.h_max, h_factor, self.cfg.smoothing)
+        thin = _thin_dummy_wall(self.blocks, kappa, self.cfg.h_max, h_factor,
+                                self.cfg.smoothing)
         if thin:
             i, b, reach, need = thin
             return (f"h_factor {h_factor:.6g} needs {need} rows of "
@@ -534,11 +534,13 @@ def _build(raw: dict, file: str) -> Scene:
         rho_all = np.concatenate([b.rho for b in blocks])
         h_max = h_max_factor * h_factor * float(np.max((m_all / rho_all) ** (1.0 / dim)))
     # before anything measures distances at kappa h (the repulsive gap below)
-    lone = _support_below_spacing(blocks, _kernel_kappa(kernel), h_factor, dx_ref, smoothing)
+    kappa = _kernel_kappa(kernel)
+    lone = _support_below_spacing(blocks, kappa, h_factor, dx_ref, smoothing)
     if lone:
         raise SceneError(lone, file=file, key="sph.h_factor")
-    repulsive = any(b.model is not None and b.model.type == "repulsive" for b in blocks) or \
-        any(g.repulsive for g in ghosts)
+    rep_blocks = [i for i, b in enumerate(blocks)
+                  if b.model is not None and b.model.type == "repulsive"]
+    repulsive = bool(rep_blocks) or any(g.repulsive for g in ghosts)
     rep_t = _Table(raw.get("repulsion", {}), "repulsion", file)
     powers = (12, 4)
     if repulsive:
@@ -561,15 +563,12 @@ def _build(raw: dict, file: str) -> Scene:
                 for g in ghosts if g.repulsive]
         # a repulsive wall block's line is its particles: the nearest fluid particle
         # within kappa h_max (the farthest a pair is sure to be in the neighbour list)
-        kappa = _kernel_kappa(kernel)
-        for i, b in enumerate(blocks):
-            if b.model is not None and b.model.type == "repulsive":
-                d = _min_distance(fl, b.x, kappa * h_max)
-                if d is not None:
-                    gaps.append((d, f"the particles of block[{i}] ({b.name!r})"))
+        for i in rep_blocks:
+            d = _min_distance(fl, blocks[i].x, kappa * h_max)
+            if d is not None:
+                gaps.append((d, f"the particles of block[{i}] ({blocks[i].name!r})"))
         gap, where = min(gaps) if gaps else (None, "")
         r0 = rep_t.get("r0", float, dx_ref if gap is None else min(dx_ref, gap), positive=True)
-        rep_blocks = any(b.model is not None and b.model.type == "repulsive" for b in blocks)
         if rep_blocks and r0 > kappa * h_max * (1 + 1e-9):  # (a ghost plane needs no list)
             raise rep_t.err("r0", f"{r0:g} is beyond the kernel support kappa h_max = "
                                   f"{kappa * h_max:.4g}: the neighbour list holds no pair "
@@ -643,8 +642,6 @@ def _build(raw: dict, file: str) -> Scene:
     output = out_t.get("file", str, None)
     out_t.finish()
 
-    from .kernels import get as get_kernel
-    kappa = get_kernel(kernel).kappa
     thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
     if thin:
         i, b, reach, need = thin
@@ -1048,7 +1045,8 @@ def _cells_for_walls(cfg, x, kind):
     if cfg.dim == 1 or not len(walls):
         return cfg  # 1D: all pairs, nothing folds
     rc = cutoff(cfg)
-    lo, hi = cell_origin(cfg), cell_origin(cfg) + cell_box(cfg)
+    lo = cell_origin(cfg)
+    hi = lo + cell_box(cfg)
     free = ~np.asarray(cfg.periodic)
     w_lo, w_hi = walls.min(0), walls.max(0)
     if not np.any(free & ((w_lo < lo) | (w_hi >= hi))):
