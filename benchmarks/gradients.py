@@ -59,6 +59,9 @@ def main():
     ap.add_argument("--max-gib", type=float, default=8.0)
     ap.add_argument("--memory-only", action="store_true",
                     help="compile and report memory, run nothing (times print as nan)")
+    ap.add_argument("--tile-slots", type=int, default=None, metavar="S",
+                    help="pair slots per tile of rows (Config.tile_slots; 0: one tile; "
+                         "default: jaxsph's choice)")
     ap.add_argument("--breakdown", action="store_true",
                     help="instead: where the gradient's time goes (rebuilds, forward, backward)")
     a = ap.parse_args()
@@ -66,7 +69,7 @@ def main():
         a.n, a.steps = 2500, [30, 300]
     dx = 1.0 / round(math.sqrt(a.n))
     sc = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}"])
-    cfg, st, prm = sc.cfg, sc.state, sc.params
+    cfg, st, prm = sc.cfg.replace(tile_slots=a.tile_slots), sc.state, sc.params
     search = neighbours.make(cfg, warn=False)
     nbrs = search.allocate(st.x)
     k = cfg.rebuild_every

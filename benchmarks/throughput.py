@@ -4,7 +4,8 @@
 
 Rows: N = 2,500 and 10,000 in float32 and float64; at N = 10,000 float32 also the
 neighbour format (sparse / dense), the coordinate layout (soa / aos) and one row per
-effect set.  Each row runs in its own process (so float32 rows never see x64 mode).
+effect set; at N = 10,000, 25,600 and 40,000 the pair pass in tiles of rows (the
+default, :mod:`jaxsph.tiles`) against one tile.  Each row runs in its own process (so float32 rows never see x64 mode).
 Compile time is reported separately; timings are wall clock on this machine (noisy:
 compare ratios within one run).
 """
@@ -77,6 +78,10 @@ def main():
                  ("dense, aos layout", 100, "float32",
                   ['sph.neighbour_format="dense"', 'sph.layout="aos"'])]
         plan += [(name, 100, "float32", extra) for name, extra in EFFECTS.items()]
+        # the pair pass in tiles of rows (jaxsph.tiles, the default) or whole
+        plan += [(f"{name}", n, "float32", extra) for n in (100, 160, 200)
+                 for name, extra in (("tiles of rows (default)", []),
+                                     ("one tile", ["sph.tile_slots=0"]))]
     import jax
     print(f"# jaxsph throughput, 2D Taylor-Green; {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores, jax {jax.__version__}, {time.strftime('%Y-%m-%d')}")

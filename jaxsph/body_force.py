@@ -9,5 +9,5 @@ __all__ = ["gravity"]
 
 
 def gravity(ctx) -> Contribution:
-    n = ctx.state.n
+    n = ctx.pairs.own(ctx.m).shape[0]  # the receivers: all particles, or a tile's rows
     return Contribution(accel=jnp.broadcast_to(ctx.params.gravity, (n, ctx.cfg.dim)))

@@ -33,25 +33,30 @@ import jax.numpy as jnp
 from .smoothing import own_kernel
 from .terms import Contribution
 
-__all__ = ["summation", "normalised_summation", "continuity", "diffusion", "SUMMATIONS",
+__all__ = ["kernel_sum", "summation", "normalised_summation", "continuity", "diffusion",
+           "SUMMATIONS",
            "solve_h_and_density"]
 
 
-def summation(pairs, m, W, w_self, images=None):
-    """rho_i = sum_j m_j W_ij (self term included).  ``images(q)``: sum_j q_j W_ij over
-    the ghost images of i's neighbours, or None."""
-    rho = pairs.sum(pairs.at_j(m) * W) + m * w_self
-    return rho if images is None else rho + images(m)
+def kernel_sum(pairs, q, W, w_self, images=None):
+    """sum_j q_j W_ij + q_i W(0, h_i) onto the pairs' receivers, plus sum_j q_j W_ij over
+    the ghost images of i's neighbours (``images(q)``, or None).  ``w_self`` is W(0, h)
+    per particle."""
+    s = pairs.sum(pairs.at_j(q) * W) + pairs.own(q * w_self)
+    return s if images is None else s + images(q)
 
 
-def normalised_summation(pairs, m, W, w_self, images=None):
-    """rho~_i / sum_j (m_j/rho~_j) W_ij with rho~ the summation density (two pair sums)."""
-    rho_t = summation(pairs, m, W, w_self, images)
-    vol = m / rho_t
-    den = pairs.sum(pairs.at_j(vol) * W) + vol * w_self
-    if images is not None:
-        den = den + images(vol)
-    return rho_t / den
+def summation(sum_w, m):
+    """rho_i = sum_j m_j W_ij (self term included).  ``sum_w(q)``: the per-particle
+    array sum_j q_j W_ij (:func:`kernel_sum` over every particle's pairs)."""
+    return sum_w(m)
+
+
+def normalised_summation(sum_w, m):
+    """rho~_i / sum_j (m_j/rho~_j) W_ij with rho~ the summation density: two passes, the
+    second needs rho~ at every neighbour."""
+    rho_t = sum_w(m)
+    return rho_t / sum_w(m / rho_t)
 
 
 SUMMATIONS = {"summation": summation, "normalised_summation": normalised_summation}

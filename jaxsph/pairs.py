@@ -14,15 +14,22 @@ Two jax-md formats are supported (``Config.neighbour_format``):
 
 Both hold every pair in both directions, so a term is written once as 'the contribution
 of j to i', as in the literature.
+
+A dense list can also be taken a tile of rows at a time (:mod:`jaxsph.tiles`): then
+``start`` is the first receiver of the tile and ``rows`` its length, ``idx`` holds those
+rows only, per-particle arrays are read at the tile's receivers with :meth:`Pairs.own`,
+and :meth:`Pairs.sum` returns the tile's rows.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from jax.custom_batching import custom_vmap
 
 __all__ = ["Pairs", "displacement_fn", "minimum_image", "take", "segment_sum"]
@@ -101,6 +108,11 @@ def segment_sum(q, i, n: int):
     return _segment_sum_fn(int(n))(q, i)
 
 
+def _own(a, start, rows):
+    """a, or its rows start .. start + rows - 1 (a tile's receivers)."""
+    return a if start is None else lax.dynamic_slice_in_dim(a, start, rows)
+
+
 def minimum_image(d, length, periodic: bool):
     """d - L round(d / L) on a periodic axis, d otherwise."""
     if not periodic:
@@ -133,16 +145,23 @@ class Pairs:
     r: jax.Array
     n: int
     dense: bool
+    start: Optional[jax.Array] = None  # first receiver of a tile of rows (dense only)
+    rows: Optional[int] = None  # the tile's number of rows
 
     @classmethod
-    def build(cls, x, idx, cfg, xj=None) -> "Pairs":
+    def build(cls, x, idx, cfg, xj=None, start=None) -> "Pairs":
         """Pairs of the list ``idx``; ``xj`` (default x) gives the senders' positions
-        (mirror images for a ghost wall pass)."""
+        (mirror images for a ghost wall pass).  ``start``: ``idx`` holds the dense rows
+        start, start + 1, ... only (a tile, :mod:`jaxsph.tiles`)."""
         n = x.shape[0]
         xj = x if xj is None else xj
         dense = cfg.neighbour_format == "dense"
+        if start is not None and not dense:
+            raise ValueError("tiles of rows need the dense neighbour format")
+        rows = idx.shape[0] if start is not None else None
+        own = lambda a: _own(a, start, rows)  # noqa: E731
         if dense:
-            i = jnp.arange(n, dtype=idx.dtype)[:, None]
+            i = jnp.arange(n, dtype=idx.dtype)[:, None] if start is None else None
             j = idx
         else:
             i, j = idx[0], idx[1]
@@ -150,11 +169,11 @@ class Pairs:
         if cfg.layout == "soa":
             comps = [(x[:, k], xj[:, k]) for k in range(cfg.dim)]
             if dense:
-                dx = [c[:, None] - take(cj, j) for c, cj in comps]
+                dx = [own(c)[:, None] - take(cj, j) for c, cj in comps]
             else:
                 dx = [take(c, i) - take(cj, j) for c, cj in comps]
         else:  # rows of (N, d)
-            xi = x[:, None, :] if dense else take(x, i)
+            xi = own(x)[:, None, :] if dense else take(x, i)
             d = xi - take(xj, j)
             dx = [d[..., k] for k in range(cfg.dim)]
         dx = tuple(minimum_image(d, cfg.box[k], cfg.periodic[k]) for k, d in enumerate(dx))
@@ -162,12 +181,14 @@ class Pairs:
         ok = mask & (r2 > 0)
         # double where: no NaN in the gradient of sqrt at padding or coincident pairs
         r = jnp.where(ok, jnp.sqrt(jnp.where(ok, r2, 1.0)), 0.0)
-        return cls(i, j, mask, dx, r2, r, n, dense)
+        return cls(i, j, mask, dx, r2, r, n, dense, start, rows)
 
-    @staticmethod
-    def self_index(n, cfg):
-        """A list pairing every particle with itself (its own ghost image)."""
-        a = jnp.arange(n, dtype=jnp.int32)
+    def self_index(self, cfg):
+        """A list pairing every receiver of these pairs with itself (its own ghost
+        image), in the same format (and tile)."""
+        a = jnp.arange(self.n if self.rows is None else self.rows, dtype=jnp.int32)
+        if self.start is not None:
+            a = a + self.start
         return a[:, None] if cfg.neighbour_format == "dense" else jnp.stack([a, a])
 
     def masked(self, keep) -> "Pairs":
@@ -175,16 +196,22 @@ class Pairs:
         from dataclasses import replace
         return replace(self, mask=self.mask & keep)
 
+    def own(self, a):
+        """Per-particle array at the receivers these pairs sum onto: all particles, or
+        the tile's rows."""
+        return _own(a, self.start, self.rows)
+
     def at_i(self, a):
         """Per-particle array gathered at the receiver i of every pair."""
-        return a[:, None] if self.dense else take(a, self.i)
+        return self.own(a)[:, None] if self.dense else take(a, self.i)
 
     def at_j(self, a):
         """Per-particle array gathered at the sender j of every pair."""
         return take(a, self.j)
 
     def sum(self, q):
-        """sum_j q_ij onto every i (padding pairs contribute nothing)."""
+        """sum_j q_ij onto every i (padding pairs contribute nothing): per particle, or
+        per row of a tile."""
         q = jnp.where(self.mask, q, 0.0)
         if self.dense:
             return jnp.sum(q, axis=1)

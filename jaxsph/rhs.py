@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from . import (body_force, density, energy, eos as eos_mod, kernels, pressure, shifting,
-               viscosity, walls)
+               tiles, viscosity, walls)
 from .pairs import Pairs
 from .smoothing import pair_kernel, particle_h
 from .state import FLUID, Config, Params, State
@@ -134,94 +134,138 @@ def make_rhs(cfg: Config):
     def rhs(state: State, params: Params, idx) -> tuple[Rates, Aux]:
         m = state.m
         fluid = state.kind == FLUID
-        with jax.named_scope("pairs"):
-            pairs = Pairs.build(state.x, idx, cfg)
-        with jax.named_scope("density"):
-            f_i = f_j = omega = None
-            if cfg.grad_h:
-                rho, h, w, f, f_i, f_j, omega = _grad_h_kernel(pairs, state, params, cfg, kern)
-            else:
-                # h from the density at hand (lagged by one step for summation density),
-                # capped at the h_max the neighbour cut-off was built for (flagged)
-                h = particle_h(m, state.rho, params, cfg)
-                if cfg.smoothing == "variable":
-                    h = jnp.minimum(h, cfg.h_max)
-                w, f = _kernel(kern, pairs, h, cfg)
-            if rep:
-                # repulsive boundary particles take no part in the SPH sums
-                r_mask = walls.is_code(state.kind, rep)
-                sph = ~(pairs.at_i(r_mask) | pairs.at_j(r_mask))
-                w, f = jnp.where(sph, w, 0.0), jnp.where(sph, f, 0.0)
-            ghosts = []
-            if imgs:
-                with jax.named_scope("ghost_walls"):
-                    self_idx = Pairs.self_index(state.n, cfg)
-                    for image in imgs:
-                        xg, vg = walls.mirror(state.x, state.v, image, cfg.dim)
-                        for ix in (idx, self_idx):
-                            pg = Pairs.build(state.x, ix, cfg, xj=xg)
-                            pg = pg.masked(pg.at_i(fluid) & pg.at_j(fluid))
-                            wg, fg = _kernel(kern, pg, h, cfg)
-                            ghosts.append((pg, wg, fg, vg, xg))
-            if cfg.density in density.SUMMATIONS and not cfg.grad_h:
-                zero = jnp.zeros_like(m)
-                w_self = kern.w(zero, h, cfg.dim)
+        n = state.n
+        dense = cfg.neighbour_format == "dense"
+        # a dense list's pair passes go a tile of rows at a time (jaxsph.tiles); grad-h's
+        # Newton solve needs every particle's h in each iteration, so it takes one
+        rows = n if cfg.grad_h or not dense else tiles.tile_rows(n, idx.shape[1],
+                                                                  cfg.tile_slots)
+        h = None
+        if not cfg.grad_h:
+            # h from the density at hand (lagged by one step for summation density),
+            # capped at the h_max the neighbour cut-off was built for (flagged)
+            h = particle_h(m, state.rho, params, cfg)
+            if cfg.smoothing == "variable":
+                h = jnp.minimum(h, cfg.h_max)
+        r_mask = walls.is_code(state.kind, rep) if rep else None
+        mirrors = [walls.mirror(state.x, state.v, image, cfg.dim) for image in imgs]
+        whole = {}  # the untiled pass's geometry, built once for all passes
+
+        def geometry(start, it):
+            """Pairs, W_ij, F_ij (grad-h: and rho, h, F_i, F_j, Omega) and the ghost
+            passes of the rows ``it`` from ``start`` (None: the whole list)."""
+            if start is None and whole:
+                return whole
+            g = {}
+            with jax.named_scope("pairs"):
+                pairs = Pairs.build(state.x, it, cfg, start=start)
+            with jax.named_scope("density"):
+                g.update(F_i=None, F_j=None, omega=None, h=h)
+                if cfg.grad_h:
+                    rho_g, h_g, w, f, f_i, f_j, omega = _grad_h_kernel(pairs, state, params,
+                                                                      cfg, kern)
+                    g.update(rho=rho_g, h=h_g, F_i=f_i, F_j=f_j, omega=omega)
+                else:
+                    w, f = _kernel(kern, pairs, h, cfg)
+                if rep:
+                    # repulsive boundary particles take no part in the SPH sums
+                    sph = ~(pairs.at_i(r_mask) | pairs.at_j(r_mask))
+                    w, f = jnp.where(sph, w, 0.0), jnp.where(sph, f, 0.0)
+                ghosts = []
+                if imgs:
+                    with jax.named_scope("ghost_walls"):
+                        for xg, vg in mirrors:
+                            for ix in (it, pairs.self_index(cfg)):
+                                pg = Pairs.build(state.x, ix, cfg, xj=xg, start=start)
+                                pg = pg.masked(pg.at_i(fluid) & pg.at_j(fluid))
+                                wg, fg = _kernel(kern, pg, h, cfg)
+                                ghosts.append((pg, wg, fg, vg, xg))
+            g.update(pairs=pairs, W=w, F=f, ghosts=ghosts)
+            if start is None:
+                whole.update(g)
+            return g
+
+        def row_pass(fn):
+            """fn(geometry of a tile) -> (per-row outputs, per-tile maxima), over all rows."""
+            return tiles.map_rows(lambda start, it: fn(geometry(start, it)), idx, rows)
+
+        if cfg.grad_h:
+            g = geometry(None, idx)
+            rho, h = g["rho"], g["h"]
+        elif cfg.density in density.SUMMATIONS:
+            w_self = kern.w(jnp.zeros_like(m), h, cfg.dim)
+
+            def kernel_sum(g, q):
                 images = None
-                if ghosts:  # an image carries its source's field: q_j at the image
-                    images = lambda q: sum(g[0].sum(g[0].at_j(q) * g[1])  # noqa: E731
-                                           for g in ghosts)
-                rho = density.SUMMATIONS[cfg.density](pairs, m, w, w_self, images)
-            elif not cfg.grad_h:
-                rho = state.rho
+                if g["ghosts"]:  # an image carries its source's field: q_j at the image
+                    images = lambda q: sum(pg.sum(pg.at_j(q) * wg)  # noqa: E731
+                                           for pg, wg, *_ in g["ghosts"])
+                return density.kernel_sum(g["pairs"], q, g["W"], w_self, images)
+
+            with jax.named_scope("density"):
+                rho = density.SUMMATIONS[cfg.density](
+                    lambda q: row_pass(lambda g: (kernel_sum(g, q), ()))[0], m)
+        else:
+            rho = state.rho
         with jax.named_scope("eos"):
             p = eos.pressure(rho, state.u, params)
         v_visc = None
         if adami:
             with jax.named_scope("wall_extrapolation"):
-                rho, p, v_visc = walls.adami_fields(pairs, w, state, rho, p, params, cfg, eos)
+                (rho, p, v_visc), _ = row_pass(
+                    lambda g: (walls.adami_fields(g["pairs"], g["W"], state, rho, p, params,
+                                                  cfg, eos), ()))
         with jax.named_scope("eos"):
             c = eos.sound_speed(rho, state.u, params)
         common = dict(cfg=cfg, params=params, state=state, rho=rho, p=p, c=c, h=h,
                       v_visc=v_visc)
-        passes = [(Context(pairs=pairs, W=w, F=f, F_i=f_i, F_j=f_j, omega=omega, **common),
-                   terms)]
-        for pg, wg, fg, vg, xg in ghosts:
-            jf = None
-            if "gravity" in cfg.effects:
-                # hydrostatic image pressure: p_j' = p_j + rho_j g . (x_j' - x_j)
-                gx = sum(params.gravity[k] * (xg[:, k] - state.x[:, k]) for k in range(cfg.dim))
-                jf = {"p": p + rho * gx}
-            passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True, j_fields=jf,
-                                   **common), image_terms))
-        dv = [jnp.zeros_like(m) for _ in range(cfg.dim)]
-        drho = du = accel = shift = None
-        mu_max = jnp.zeros((), m.dtype)
-        for ctx, tl in passes:
-            cx = cv = crho = cu = cs = None
-            for name, term in tl:
-                with jax.named_scope(name):
-                    out = term(ctx)
-                cx, cv = _add(cx, out.x), _add(cv, out.v)
-                crho, cu, cs = _add(crho, out.rho), _add(cu, out.u), _add(cs, out.shift)
-                accel = _add(accel, out.accel)
-            with jax.named_scope("reduce"):
-                pr = ctx.pairs
-                for k in range(cfg.dim):
-                    q = None if cx is None else cx * pr.dx[k]
-                    if cv is not None:
-                        q = _add(q, cv * ctx.dv_visc[k])
-                    if q is not None:
-                        dv[k] = dv[k] + pr.sum(q)
-                if cs is not None:
-                    s_k = jnp.stack([pr.sum(cs * pr.dx[k]) for k in range(cfg.dim)], 1)
-                    shift = _add(shift, s_k)
-                drho = _add(drho, None if crho is None else pr.sum(crho))
-                du = _add(du, None if cu is None else pr.sum(cu))
-            if "mu_ij" in ctx.shared:
-                mu_max = jnp.maximum(mu_max, jnp.max(jnp.abs(ctx.shared["mu_ij"])))
-        dv = jnp.stack(dv, axis=1)
-        if accel is not None:
-            dv = dv + accel
+
+        def forces(g):
+            """The terms' rates at a tile's rows, and its max mu_ij."""
+            passes = [(Context(pairs=g["pairs"], W=g["W"], F=g["F"], F_i=g["F_i"],
+                               F_j=g["F_j"], omega=g["omega"], **common), terms)]
+            for pg, wg, fg, vg, xg in g["ghosts"]:
+                jf = None
+                if "gravity" in cfg.effects:
+                    # hydrostatic image pressure: p_j' = p_j + rho_j g . (x_j' - x_j)
+                    gx = sum(params.gravity[k] * (xg[:, k] - state.x[:, k])
+                             for k in range(cfg.dim))
+                    jf = {"p": p + rho * gx}
+                passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True,
+                                       j_fields=jf, **common), image_terms))
+            own_m = g["pairs"].own(m)
+            dv = [jnp.zeros_like(own_m) for _ in range(cfg.dim)]
+            drho = du = accel = shift = None
+            mu_max = jnp.zeros((), m.dtype)
+            for ctx, tl in passes:
+                cx = cv = crho = cu = cs = None
+                for name, term in tl:
+                    with jax.named_scope(name):
+                        out = term(ctx)
+                    cx, cv = _add(cx, out.x), _add(cv, out.v)
+                    crho, cu, cs = _add(crho, out.rho), _add(cu, out.u), _add(cs, out.shift)
+                    accel = _add(accel, out.accel)
+                with jax.named_scope("reduce"):
+                    pr = ctx.pairs
+                    for k in range(cfg.dim):
+                        q = None if cx is None else cx * pr.dx[k]
+                        if cv is not None:
+                            q = _add(q, cv * ctx.dv_visc[k])
+                        if q is not None:
+                            dv[k] = dv[k] + pr.sum(q)
+                    if cs is not None:
+                        s_k = jnp.stack([pr.sum(cs * pr.dx[k]) for k in range(cfg.dim)], 1)
+                        shift = _add(shift, s_k)
+                    drho = _add(drho, None if crho is None else pr.sum(crho))
+                    du = _add(du, None if cu is None else pr.sum(cu))
+                if "mu_ij" in ctx.shared:
+                    mu_max = jnp.maximum(mu_max, jnp.max(jnp.abs(ctx.shared["mu_ij"])))
+            dv = jnp.stack(dv, axis=1)
+            if accel is not None:
+                dv = dv + accel
+            return (dv, drho, du, shift), mu_max
+
+        (dv, drho, du, shift), mu_max = row_pass(forces)
         if drho is not None and fixed_rho:
             drho = jnp.where(walls.is_code(state.kind, fixed_rho), 0.0, drho)
         if shift is not None:

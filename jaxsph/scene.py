@@ -8,8 +8,8 @@ allowed values.  The format is documented in the README; the sections are
 
 ``[scene]`` name, dim, dtype; ``[domain]`` lo, hi, periodic; ``[sph]`` kernel,
 smoothing, h_factor, symmetrisation, grad_h, density, pressure_gradient, integrator,
-skin, rebuild_every, neighbour_format, layout, h_max_factor, newton_iterations, dx;
-``[eos]`` type and constants; ``[effects]`` gravity, artificial_viscosity,
+skin, rebuild_every, neighbour_format, layout, tile_slots, h_max_factor,
+newton_iterations, dx; ``[eos]`` type and constants; ``[effects]`` gravity, artificial_viscosity,
 physical_viscosity, energy, shifting, density_diffusion; ``[[block]]``
 particle blocks (fluid or wall: dummy or repulsive); ``[[ghost]]`` mirror walls;
 ``[repulsion]`` the repulsive wall force's constants; ``[time]`` t_end, dt, cfl,
@@ -253,7 +253,7 @@ class Scene:
     def resolved(self) -> dict:
         """The scene as run: the file's keys, the [sph] choices (kernel, smoothing, h_factor,
         symmetrisation, grad_h, density, pressure_gradient, integrator, skin,
-        rebuild_every, neighbour_format, dx; not layout, h_max_factor or
+        rebuild_every, neighbour_format, dx; not layout, tile_slots, h_max_factor or
         newton_iterations, which keep the file's value or their default), c0, the density guard,
         dt and frames, and the resolved sizes, terms and limits (README, HDF5 output)."""
         out = copy.deepcopy(self.raw)
@@ -403,6 +403,7 @@ def _build(raw: dict, file: str) -> Scene:
     rebuild = sph.get("rebuild_every", int, 0, nonneg=True)
     nformat = sph.get("neighbour_format", str, "dense", choices=("sparse", "dense"))
     layout = sph.get("layout", str, "soa", choices=("soa", "aos"))
+    tile_slots = sph.get("tile_slots", int, None, nonneg=True)  # None: jaxsph.tiles picks
     h_max_factor = sph.get("h_max_factor", float, 1.0 if smoothing == "constant" else 1.5,
                            positive=True)
     newton_given = "newton_iterations" in sph.data
@@ -668,7 +669,7 @@ def _build(raw: dict, file: str) -> Scene:
                     symm, grad_h, energy_form, integrator, skin_h * h_max, rebuild, nformat,
                     layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
                     allow, output, ghosts, powers, shift_form)
-    scene.cfg = scene.cfg.replace(density_range=density_range)
+    scene.cfg = scene.cfg.replace(density_range=density_range, tile_slots=tile_slots)
     scene.max_neighbour_growth = growth
     return scene
 

@@ -188,6 +188,8 @@ class Config:
       shifting: the particle-shifting form, 'lind' or 'sun' (:mod:`jaxsph.shifting`).
       density_range: (rho_min, rho_max) a fluid particle's density must stay within
         (a guard flag, see :mod:`jaxsph.simulate`); () for no bound beyond rho > 0.
+      tile_slots: pair slots per tile of rows of a dense list (:mod:`jaxsph.tiles`):
+        None picks them (2^17 on the CPU, one tile elsewhere), 0 takes the list whole.
       cells_lo, cells_hi: per axis, how far the neighbour cells must reach to hold the
         fixed wall particles (half a cut-off beyond the outermost), where they stand
         more than one cut-off outside the domain (:func:`jaxsph.neighbours.cell_box`);
@@ -225,6 +227,7 @@ class Config:
     density_range: tuple = ()
     cells_lo: tuple = ()
     cells_hi: tuple = ()
+    tile_slots: Optional[int] = None
 
     @property
     def box(self) -> tuple:

@@ -121,34 +121,37 @@ def repulsive_codes(cfg):
 def adami_fields(pairs, W, state, rho, p, params, cfg, eos):
     """Extrapolated wall pressure, density and viscous velocity (Adami et al. 2012).
 
-    Returns (rho, p, v_visc): ``rho`` and ``p`` with the 'adami'-pressure wall entries
-    replaced, ``v_visc`` (N, d) the velocity the viscous term uses (fluid: v; walls
-    with 'adami' velocity: 2 v_w - v~; other walls: v_w).
+    Returns (rho, p, v_visc) at the pairs' receivers (all particles, or a tile's rows):
+    ``rho`` and ``p`` with the 'adami'-pressure wall entries replaced, ``v_visc`` (N, d)
+    the velocity the viscous term uses (fluid: v; walls with 'adami' velocity:
+    2 v_w - v~; other walls: v_w).
     """
+    own = pairs.own
     fluid_j = pairs.at_j(state.kind == FLUID)
     wf = jnp.where(fluid_j, W, 0.0)
     den = pairs.sum(wf)
     has = den > 0
     safe = jnp.where(has, den, 1.0)
-    v = state.v
+    kind, v_own = own(state.kind), own(state.v)
+    rho_own, p_own, v = own(rho), own(p), v_own
     pc = codes(cfg, lambda m: m.type == "dummy" and m.pressure == "adami")
     if pc:
         g_dot_x = sum(params.gravity[k] * pairs.dx[k] for k in range(cfg.dim))
         num = pairs.sum(wf * (pairs.at_j(p) + pairs.at_j(rho) * g_dot_x))
         pw = num / safe
-        sel = is_code(state.kind, pc) & has  # a wall particle with no fluid near keeps its own
-        p = jnp.where(sel, pw, p)
-        rho = jnp.where(sel, eos.density(pw, state.u, params), rho)
+        sel = is_code(kind, pc) & has  # a wall particle with no fluid near keeps its own
+        u = None if state.u is None else own(state.u)
+        p_own = jnp.where(sel, pw, p_own)
+        rho_own = jnp.where(sel, eos.density(pw, u, params), rho_own)
     vc = codes(cfg, lambda m: m.type == "dummy" and m.velocity == "adami")
     if vc:
-        vt = jnp.stack([pairs.sum(wf * pairs.at_j(v[:, k])) for k in range(cfg.dim)], 1)
-        vt = jnp.where(has[:, None], vt / safe[:, None], v)
-        sel = is_code(state.kind, vc)[:, None]
-        v = jnp.where(sel, 2.0 * state.v - vt, v)
-    return rho, p, v
+        vt = jnp.stack([pairs.sum(wf * pairs.at_j(state.v[:, k])) for k in range(cfg.dim)], 1)
+        vt = jnp.where(has[:, None], vt / safe[:, None], v_own)
+        sel = is_code(kind, vc)[:, None]
+        v = jnp.where(sel, 2.0 * v_own - vt, v_own)
+    return rho_own, p_own, v
 
 
-# ---------------------------------------------------------------------------- ghosts
 def images(cfg) -> tuple:
     """Every combination of at most one ghost wall per axis (the corner images too)."""
     per_axis = {}
@@ -199,10 +202,11 @@ def wall_repulsion(ctx) -> Contribution:
     accel = None
     planes = [g for g in cfg.ghosts if g.repulsive]
     if planes:
-        cols = [jnp.zeros_like(ctx.m) for _ in range(cfg.dim)]
+        own = ctx.pairs.own  # the receivers: all particles, or a tile's rows
+        cols = [jnp.zeros_like(own(ctx.m)) for _ in range(cfg.dim)]
         for g in planes:
-            d = g.side * (ctx.state.x[:, g.axis] - g.at)
-            near = fluid & (d > 0) & (d < r0)
+            d = g.side * (own(ctx.state.x[:, g.axis]) - g.at)
+            near = own(fluid) & (d > 0) & (d < r0)
             q = r0 / jnp.where(near, d, 1.0)
             f = jnp.where(near, D * (q**p1 - q**p2) / jnp.where(near, d, 1.0), 0.0)
             cols[g.axis] = cols[g.axis] + g.side * f
