@@ -109,8 +109,13 @@ def _grad_h_kernel(pairs, state, params, cfg, kern):
 
 
 @functools.lru_cache(maxsize=64)
-def make_rhs(cfg: Config):
+def make_rhs(cfg: Config, remat: bool = False):
     """rhs(state, params, idx) -> (Rates, Aux) for the static configuration ``cfg``.
+
+    ``remat=True``: every pair pass is remat'ed in reverse mode, also a list taken in one
+    tile (:func:`jaxsph.tiles.map_rows`), so that the derivative keeps only per-particle
+    arrays of a step, never its per-pair ones (the 'block' and 'nested' checkpoint
+    schemes, which then need no remat of their own per step).
 
     Memoised on ``cfg`` (a pure function of it): equal configurations get the same
     function, so JAX's compilation caches serve every program built on it."""
@@ -149,7 +154,9 @@ def make_rhs(cfg: Config):
                 h = jnp.minimum(h, cfg.h_max)
         r_mask = walls.is_code(state.kind, rep) if rep else None
         mirrors = [walls.mirror(state.x, state.v, image, cfg.dim) for image in imgs]
-        whole = {}  # the untiled pass's geometry, built once for all passes
+        # the untiled pass's geometry, built once for all passes (each remat'ed pass
+        # builds its own)
+        whole = None if remat else {}
 
         def geometry(start, it):
             """Pairs, W_ij, F_ij (grad-h: and rho, h, F_i, F_j, Omega) and the ghost
@@ -181,13 +188,14 @@ def make_rhs(cfg: Config):
                                 wg, fg = _kernel(kern, pg, h, cfg)
                                 ghosts.append((pg, wg, fg, vg, xg))
             g.update(pairs=pairs, W=w, F=f, ghosts=ghosts)
-            if start is None:
+            if start is None and whole is not None:
                 whole.update(g)
             return g
 
         def row_pass(fn):
             """fn(geometry of a tile) -> (per-row outputs, per-tile maxima), over all rows."""
-            return tiles.map_rows(lambda start, it: fn(geometry(start, it)), idx, rows)
+            return tiles.map_rows(lambda start, it: fn(geometry(start, it)), idx, rows,
+                                  remat)
 
         if cfg.grad_h:
             g = geometry(None, idx)

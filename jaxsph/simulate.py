@@ -215,9 +215,10 @@ _CHUNK_ONLY_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config)
                         if f.name in CHUNK_ONLY_FIELDS}
 
 
-def make_step(cfg: Config):
+def make_step(cfg: Config, remat: bool = False):
     """(init, step, rhs): ``step(carry, idx, params) -> carry`` is one time step with a
     fixed neighbour list, ``init(state, params, idx) -> carry`` the carry it starts from.
+    ``remat``: the right-hand side's pair passes are remat'ed (``make_rhs``).
 
     This and :func:`make_chunk` are memoised on their (static) arguments, as
     :func:`jaxsph.rhs.make_rhs` and :func:`jaxsph.neighbours.make` are: a loop of runs
@@ -226,12 +227,12 @@ def make_step(cfg: Config):
     The step does not depend on :data:`CHUNK_ONLY_FIELDS`, so configurations that differ
     only there share it (the scene loader's initial rates and the run's first carry are
     then one program)."""
-    return _make_step(cfg.replace(**_CHUNK_ONLY_DEFAULTS))
+    return _make_step(cfg.replace(**_CHUNK_ONLY_DEFAULTS), remat)
 
 
 @functools.lru_cache(maxsize=64)
-def _make_step(cfg: Config):
-    rhs = make_rhs(cfg)
+def _make_step(cfg: Config, remat: bool = False):
+    rhs = make_rhs(cfg, remat)
     integ = integrators.get(cfg)
 
     def init(state, params, idx):
@@ -270,11 +271,13 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
         raise ValueError(f"checkpoint={checkpoint!r}; choose one of {CHECKPOINTS}")
     if stoppable and members:
         raise ValueError("a stoppable chunk runs one member")
-    _, step, _ = make_step(cfg)
+    # 'block' and 'nested' remat the right-hand side's pair passes inside the step (a
+    # step's derivative then keeps per-particle arrays only); 'step' remats whole steps
+    _, step, _ = make_step(cfg, remat=checkpoint in ("block", "nested"))
     k = cfg.rebuild_every
     disp = displacement_fn(cfg)
     half_skin2 = (0.5 * cfg.skin) ** 2
-    if checkpoint in ("step", "nested"):
+    if checkpoint == "step":
         step = jax.checkpoint(step, prevent_cse=False)
     wrap = _wrap_periodic(cfg)
 

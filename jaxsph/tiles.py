@@ -65,7 +65,7 @@ def tile_rows(n: int, k: int, slots) -> int:
     return max(1, min(n, rows))
 
 
-def map_rows(fn, per_row, rows: int):
+def map_rows(fn, per_row, rows: int, remat: bool = False):
     """Per-receiver outputs of ``fn(start, tile)`` for every row of ``per_row``.
 
     ``per_row``: an array (a dense list, (N, K)) or pytree of arrays with a leading axis
@@ -73,9 +73,12 @@ def map_rows(fn, per_row, rows: int):
     ``fn(start, tile) -> (out, per_tile)``: ``out`` a pytree of arrays with a leading axis
     of the tile's rows, ``per_tile`` a pytree of scalars reduced by max over the tiles.
     ``start`` is None when ``rows`` covers all N (one call on all of ``per_row``,
-    exactly the untiled pass), else a traced int32."""
+    exactly the untiled pass), else a traced int32.  Tiles are always remat'ed in
+    reverse mode; ``remat=True`` remats the one-tile pass too."""
     n = jax.tree_util.tree_leaves(per_row)[0].shape[0]
     if rows >= n:
+        if remat:
+            return jax.checkpoint(lambda a: fn(None, a), prevent_cse=False)(per_row)
         return fn(None, per_row)
     n_tiles = math.ceil(n / rows)
     starts = jnp.minimum(jnp.arange(n_tiles, dtype=jnp.int32) * rows, n - rows)
