@@ -251,12 +251,16 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
 
     ``n_blocks`` blocks of ``cfg.rebuild_every`` steps.  ``checkpoint``: 'none',
     'step' (remat every step), 'block' (remat every block) or 'nested' (an outer scan
-    over groups of ~sqrt(n_blocks) blocks, each group remat'ed, and every step inside
-    remat'ed: reverse mode stores ~sqrt(n_blocks) group carries plus one group's step
-    carries instead of every step's residuals, for one extra forward pass; Griewank &
-    Walther 2008, ch. 12) for reverse mode.  Measured (Taylor-Green, N = 2,500, T = 300,
-    one run): 'nested' grad/forward 5.1x at 0.043 GiB, 'step' 4.9x at 0.121 GiB; with
-    each block remat'ed instead of each step, 'nested' took 15.8x.
+    over groups of ~sqrt(n_blocks) blocks, each group remat'ed: reverse mode stores
+    ~sqrt(n_blocks) group carries plus one group's per-step arrays instead of every
+    step's residuals, for one extra forward pass; Griewank & Walther 2008, ch. 12) for
+    reverse mode.  'block' and 'nested' build the step on ``make_rhs(cfg, remat=True)``:
+    its pair passes are remat'ed, so the steps of a block or group keep per-particle
+    arrays, not per-pair ones, and need no remat of their own (which evaluated the
+    physics once more).  Measured (Taylor-Green, N = 2,500, T = 300, paired rounds,
+    ``benchmarks/gradients.py --quick``): 'step' 3.2x the forward run (0.124 GiB),
+    'block' 4.1x (0.109 GiB; 8.8x to 10.8x with every step's residuals stored), 'nested'
+    3.9x (0.049 GiB; 4.4x to 4.9x with every step remat'ed).
 
     ``members=True``: carry, nbrs and params have a leading member axis (a sweep); the
     steps are vmapped, and the neighbour lists of all members are rebuilt together
