@@ -122,3 +122,26 @@ def test_tile_rows():
     assert tiles.tile_rows(1000, 50, 1_000) == 20  # below 2 * 16 rows: as it is
     assert tiles.tile_rows(10_000, 75, None) == (
         1744 if jax.default_backend() == "cpu" else 10_000)
+
+
+def test_tiles_under_vmap_and_jvp():
+    """A sweep's vmapped members and forward mode (jax.jvp) see the same tiled pass:
+    each member's rates equal its own untiled rates, and the tangent the untiled one."""
+    sc, cfg, state, idx = _setup("dam_break")
+    n, k = idx.shape
+    tiled = make_rhs(cfg.replace(tile_slots=(n // 3 + 5) * k))
+    whole = make_rhs(cfg.replace(tile_slots=0))
+    alphas = jnp.array([0.02, 0.3])
+    params = jax.vmap(lambda a: dataclasses.replace(sc.params, alpha=a))(alphas)
+    dv = jax.jit(jax.vmap(lambda p: tiled(state, p, idx)[0].dv))(params)
+    for m in range(2):
+        ref = whole(state, dataclasses.replace(sc.params, alpha=alphas[m]), idx)[0].dv
+        assert float(jnp.max(jnp.abs(dv[m] - ref)) / jnp.max(jnp.abs(ref))) < 1e-12
+
+    def tangent(rhs):
+        f = lambda a: rhs(state, dataclasses.replace(sc.params, alpha=a), idx)[0].dv  # noqa: E731
+        return jax.jit(lambda a: jax.jvp(f, (a,), (jnp.ones_like(a),))[1])(alphas[1])
+
+    t_tiled, t_whole = tangent(tiled), tangent(whole)
+    assert float(jnp.max(jnp.abs(t_whole))) > 0
+    assert float(jnp.max(jnp.abs(t_tiled - t_whole)) / jnp.max(jnp.abs(t_whole))) < 1e-10
