@@ -1,11 +1,14 @@
 """The right-hand side, composed from the terms a scene names and nothing else.
 
-``make_rhs(cfg)`` returns ``rhs(state, params, idx) -> (Rates, Aux)``.  One pass over
-the pairs computes W_ij and grad W_ij once; every term in ``cfg.effects`` adds its
-share inside ``jax.named_scope(term_name)`` (so a test can read from the jaxpr what was
-compiled), and each output field is summed onto particles once.  Ghost walls add one
-pair pass per mirror image over the same list (scope ``ghost_walls``); extrapolated
-dummy walls one pre-pass (scope ``wall_extrapolation``).
+``make_rhs(cfg)`` returns ``rhs(state, params, idx) -> (Rates, Aux)``.  The pair passes
+are: summation density (two for the normalised one), the extrapolation of dummy walls
+(scope ``wall_extrapolation``) and the terms; each needs the one before it at every
+neighbour.  In the last, every term in ``cfg.effects`` adds its share inside
+``jax.named_scope(term_name)`` (so a test can read from the jaxpr what was compiled),
+and each output field is summed onto particles once.  Ghost walls add one pair pass per
+mirror image over the same list (scope ``ghost_walls``).  A long dense list goes through
+each pass a tile of rows at a time (:mod:`jaxsph.tiles`, W_ij and F_ij computed per
+tile and pass); otherwise the passes share one W_ij and F_ij.
 
 Terms (``TERMS``; the scene's ``[effects]`` names them):
 
