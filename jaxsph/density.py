@@ -42,7 +42,7 @@ def kernel_sum(pairs, q, W, w_self, images=None):
     """sum_j q_j W_ij + q_i W(0, h_i) onto the pairs' receivers, plus sum_j q_j W_ij over
     the ghost images of i's neighbours (``images(q)``, or None).  ``w_self`` is W(0, h)
     per particle."""
-    s = pairs.sum(pairs.at_j(q) * W) + pairs.own(q * w_self)
+    s = pairs.sum(pairs.at_j(q) * W) + pairs.own(q) * pairs.own(w_self)
     return s if images is None else s + images(q)
 
 

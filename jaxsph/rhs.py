@@ -184,12 +184,12 @@ def make_rhs(cfg: Config, remat: bool = False):
                 ghosts = []
                 if imgs:
                     with jax.named_scope("ghost_walls"):
-                        for xg, vg in mirrors:
+                        for gi, (xg, vg) in enumerate(mirrors):
                             for ix in (it, pairs.self_index(cfg)):
                                 pg = Pairs.build(state.x, ix, cfg, xj=xg, start=start)
                                 pg = pg.masked(pg.at_i(fluid) & pg.at_j(fluid))
                                 wg, fg = _kernel(kern, pg, h, cfg)
-                                ghosts.append((pg, wg, fg, vg, xg))
+                                ghosts.append((pg, wg, fg, vg, gi))
             g.update(pairs=pairs, W=w, F=f, ghosts=ghosts)
             if start is None and whole is not None:
                 whole.update(g)
@@ -200,9 +200,8 @@ def make_rhs(cfg: Config, remat: bool = False):
             return tiles.map_rows(lambda start, it: fn(geometry(start, it)), idx, rows,
                                   remat)
 
-        if cfg.grad_h:
-            g = geometry(None, idx)
-            rho, h = g["rho"], g["h"]
+        if cfg.grad_h:  # one pass (rows = n), remat'ed like the others where asked
+            (rho, h), _ = row_pass(lambda g: ((g["rho"], g["h"]), ()))
         elif cfg.density in density.SUMMATIONS:
             w_self = kern.w(jnp.zeros_like(m), h, cfg.dim)
 
@@ -230,18 +229,19 @@ def make_rhs(cfg: Config, remat: bool = False):
             c = eos.sound_speed(rho, state.u, params)
         common = dict(cfg=cfg, params=params, state=state, rho=rho, p=p, c=c, h=h,
                       v_visc=v_visc)
+        p_images = None
+        if mirrors and "gravity" in cfg.effects:
+            # hydrostatic image pressure: p_j' = p_j + rho_j g . (x_j' - x_j), per
+            # particle and image, once (not per tile)
+            p_images = [p + rho * sum(params.gravity[k] * (xg[:, k] - state.x[:, k])
+                                      for k in range(cfg.dim)) for xg, _ in mirrors]
 
         def forces(g):
             """The terms' rates at a tile's rows, and its max mu_ij."""
             passes = [(Context(pairs=g["pairs"], W=g["W"], F=g["F"], F_i=g["F_i"],
                                F_j=g["F_j"], omega=g["omega"], **common), terms)]
-            for pg, wg, fg, vg, xg in g["ghosts"]:
-                jf = None
-                if "gravity" in cfg.effects:
-                    # hydrostatic image pressure: p_j' = p_j + rho_j g . (x_j' - x_j)
-                    gx = sum(params.gravity[k] * (xg[:, k] - state.x[:, k])
-                             for k in range(cfg.dim))
-                    jf = {"p": p + rho * gx}
+            for pg, wg, fg, vg, gi in g["ghosts"]:
+                jf = None if p_images is None else {"p": p_images[gi]}
                 passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True,
                                        j_fields=jf, **common), image_terms))
             own_m = g["pairs"].own(m)
