@@ -155,12 +155,9 @@ class SweepResult:
 def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
     """dt over each member's smallest time-step limit (:func:`jaxsph.timestep.limits`)
     at the end of a frame, for the first ``m`` members."""
-    host = jax.tree_util.tree_map(np.asarray, (carry.state, carry.rates, carry.aux, prm_b))
-    out = np.empty(m)
-    for i in range(m):
-        st, rates, aux, p = jax.tree_util.tree_map(lambda a: a[i], host)
-        out[i] = dt / min(timestep.limits(st, p, rates, aux, cfg).values())
-    return out
+    st, rates, aux, p = jax.tree_util.tree_map(lambda a: np.asarray(a)[:m],
+                                               (carry.state, carry.rates, carry.aux, prm_b))
+    return dt / timestep.member_limits(st, p, rates, aux, cfg)
 
 
 #: pair slots (particles x neighbour capacity) one vmapped batch of members may hold on

@@ -12,14 +12,16 @@ constants, ``mu`` dynamic viscosity, ``rho`` density.
 
 ``limits`` evaluates them for a state; the run uses the smallest, times the scene's ``time.cfl``.
 ``limiting_particles`` gives the same limits with the particle that sets each one, for
-the run-time re-check (:class:`jaxsph.simulate.Simulation`, ``check_dt``).
+the run-time re-check (:class:`jaxsph.simulate.Simulation`, ``check_dt``);
+``member_limits`` the smallest limit of each member of a sweep (a leading member axis),
+in one pass over all of them.
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["limits", "limiting_particles", "CRITERIA"]
+__all__ = ["limits", "limiting_particles", "member_limits", "CRITERIA"]
 
 CRITERIA = ("force", "cfl_viscous", "morris")
 
@@ -35,15 +37,34 @@ def limits(state, params, rates, aux, cfg) -> dict:
 
 def _per_particle(h, a, c, rho, alpha, beta, mu_max, mu):
     """Each criterion's dt limit per particle (inf where it does not apply) and the
-    quantity behind it, as (limits array, {name: array}) pairs keyed by criterion."""
+    quantity behind it, as (limits array, {name: array}) pairs keyed by criterion.
+    The constants are scalars, or (M, 1) columns against (M, N) fields (members)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         force = np.where(a > 0, 0.4 * np.sqrt(h / np.where(a > 0, a, 1.0)), np.inf)
         den = c + 0.6 * (alpha * c + beta * mu_max)
         cv = np.where(den > 0, 0.25 * h / np.where(den > 0, den, 1.0), np.inf)
-        morris = 0.125 * rho * h**2 / mu if mu > 0 else np.full_like(h, np.inf)
+        morris = np.where(mu > 0, 0.125 * rho * h**2 / np.where(mu > 0, mu, 1.0), np.inf)
     return {"force": (force, {"|dv/dt|": a, "h": h}),
-            "cfl_viscous": (cv, {"c": c, "h": h, "max mu_ij": np.full_like(h, mu_max)}),
+            "cfl_viscous": (cv, {"c": c, "h": h,
+                                 "max mu_ij": np.broadcast_to(mu_max, np.shape(h))}),
             "morris": (morris, {"rho": rho, "h": h})}
+
+
+def member_limits(state, params, rates, aux, cfg) -> np.ndarray:
+    """(M,): each member's smallest limit (the minimum of :func:`limits`' values) for
+    fields with a leading member axis, all members in one pass (a sweep's per-frame
+    re-check: a loop over 32 members took 5 ms a frame at N = 100)."""
+    fluid = np.asarray(state.kind) == 0  # (M, N)
+    col = lambda v: np.asarray(v).reshape(-1, 1)  # noqa: E731  (M,) -> (M, 1)
+    av = "artificial_viscosity" in cfg.effects
+    per = _per_particle(np.asarray(aux.h), np.linalg.norm(np.asarray(rates.dv), axis=-1),
+                        np.asarray(aux.c), np.asarray(aux.rho),
+                        col(params.alpha) if av else 0.0, col(params.beta) if av else 0.0,
+                        col(aux.mu_max),
+                        col(params.mu) if "physical_viscosity" in cfg.effects else 0.0)
+    lims = [np.min(np.where(fluid, lim, np.inf), axis=-1, initial=np.inf)
+            for lim, _ in per.values()]
+    return np.min(np.stack(lims), axis=0).astype(float)
 
 
 def limiting_particles(state, params, rates, aux, cfg) -> dict:

@@ -53,3 +53,31 @@ def test_each_criterion_by_hand():
 def test_without_artificial_viscosity_alpha_and_beta_do_not_count():
     args = _case([10.0, 20.0], [1.0, 1.0], mu_max=3.0, effects=("pressure",))
     assert timestep.limits(*args)["cfl_viscous"] == pytest.approx(0.25 * 0.13 / 20.0)
+
+
+def test_member_limits_are_each_members_smallest_limit():
+    """``member_limits`` (a sweep's members stacked on a leading axis, one pass) gives
+    each member the minimum of its own ``limits``: members with different alpha, beta,
+    mu (one of them 0: no Morris limit) and max mu_ij, a wall particle with the largest
+    acceleration that does not count, and a member whose smallest limit is each
+    criterion in turn."""
+    cases = [_case([10.0, 20.0, 5.0], [4.0, 9.0, 100.0], mu_max=3.0, mu=1e-3,
+                   effects=("pressure", "artificial_viscosity", "physical_viscosity"),
+                   kind=[0, 0, 1], alpha=0.5, beta=2.0),
+             _case([1.0, 2.0, 0.0], [1e4, 1e6, 0.0], mu_max=0.0, mu=0.0,
+                   effects=("pressure", "artificial_viscosity", "physical_viscosity"),
+                   kind=[0, 1, 0], alpha=2.0, beta=0.1),
+             _case([10.0, 20.0, 5.0], [4.0, 9.0, 100.0], mu_max=3.0, mu=1e-3,
+                   effects=("pressure", "artificial_viscosity", "physical_viscosity"),
+                   kind=[0, 0, 1], alpha=3.0, beta=0.2),
+             _case([1.0, 1.0, 1.0], [0.0, 0.0, 0.0], mu_max=1.0, mu=1000.0,
+                   effects=("pressure", "artificial_viscosity", "physical_viscosity"),
+                   kind=[0, 0, 1], alpha=1.0, beta=1.0)]
+    want = [min(timestep.limits(*c).values()) for c in cases]
+    assert [min(timestep.limits(*c), key=timestep.limits(*c).get) for c in cases] == [
+        "cfl_viscous", "force", "cfl_viscous", "morris"]
+    stack = lambda *xs: np.stack([np.asarray(x) for x in xs])  # noqa: E731
+    st, p, rates, aux = (NS(**{k: stack(*(getattr(c[i], k) for c in cases))
+                               for k in vars(cases[0][i])}) for i in range(4))
+    got = timestep.member_limits(st, p, rates, aux, cases[0][4])
+    np.testing.assert_allclose(got, want, rtol=1e-12)
