@@ -282,8 +282,9 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
 
 @functools.lru_cache(maxsize=16)
 def _relist_fn(search):
-    """(x (M, N, d), lists (M, ...)) -> every member's list rebuilt from its positions."""
-    return jax.jit(lambda x, nb: jax.lax.map(lambda a: search.rebuild(*a), (x, nb)))
+    """(x (M, N, d), lists (M, ...)) -> every member's list rebuilt for its positions
+    (one shared build while the members are close, as in a frame)."""
+    return jax.jit(search.rebuild_members)
 
 
 def _relist(search, x, cap: int, most: int | None = None):

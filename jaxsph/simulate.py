@@ -264,7 +264,9 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
 
     ``members=True``: carry, nbrs and params have a leading member axis (a sweep); the
     steps are vmapped, and the neighbour lists of all members are rebuilt together
-    when any member needs it (one ``lax.cond`` outside the vmap).  Flags and
+    when any member needs it (one ``lax.cond`` outside the vmap), as one shared list
+    while the members are close
+    (:meth:`jaxsph.neighbours.NeighbourSearch.rebuild_members`).  Flags and
     first_bad_step are then per member.
 
     ``stoppable=True``: ``chunk(carry, nbrs, params, step0, stop)`` leaves the carry as
@@ -330,8 +332,8 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
             carry = jax.vmap(wrap)(carry)
             x = carry.state.x
             need = jnp.any(jax.vmap(search.needs_update)(x, nbrs))
-            nbrs = lax.cond(need, lambda nb: lax.map(lambda a: search.rebuild(*a), (x, nb)),
-                            lambda nb: nb, nbrs)
+            nbrs = lax.cond(need, lambda nb: search.rebuild_members(x, nb), lambda nb: nb,
+                            nbrs)
             carry, flags, first_bad, _ = jax.vmap(steps, in_axes=(0, 0, 0, 0, 0, None))(
                 carry, nbrs, params, flags, first_bad, n)
             return (carry, nbrs, flags, first_bad, n + k), None

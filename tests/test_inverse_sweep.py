@@ -1,4 +1,5 @@
 """Vmapped sweeps against sequential runs, per-member flags, HDF5 layout, sharding."""
+import dataclasses
 import os
 import re
 import signal
@@ -43,6 +44,46 @@ def test_vmapped_members_match_sequential_runs():
     for i, mu in [(0, mus[0]), (2, mus[2])]:
         assert r.summary[i] == pytest.approx(_sequential_ke(mu), rel=1e-10)
     assert r.summary[0] > r.summary[1] > r.summary[2]  # more viscosity, less energy
+
+
+
+def test_members_sharing_neighbour_lists_match_their_own_runs():
+    """A cell-list case (Taylor-Green, N = 400, float64): the members' chunk rebuilds
+    their lists as one shared build (the members stay within skin/8 of each other), and
+    each member's state equals a run of that member alone, with lists of its own, to
+    1e-10."""
+    import jax
+    import jax.numpy as jnp
+    from jaxsph import neighbours
+    from jaxsph.simulate import initial_carry, make_chunk
+    sc = load(TG, ["block.0.dx=0.05", 'scene.dtype="float64"', "time.output_every=0.02"],
+              t_end=0.02)
+    cfg = sc.cfg
+    assert neighbours.uses_cell_list(cfg)
+    search = neighbours.make(cfg, warn=False)
+    nb = neighbours.allocate_with_room(search, sc.state.x, 1.25)
+    n_blocks = sc.steps_per_frame // cfg.rebuild_every
+    assert n_blocks >= 3  # several rebuilds
+    mus = np.array([0.005, 0.02, 0.05])
+    params = [dataclasses.replace(sc.params, mu=jnp.asarray(mu)) for mu in mus]
+    stack = lambda ts: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *ts)  # noqa: E731
+    one = jax.jit(make_chunk(cfg, search, n_blocks))
+    alone = [one(initial_carry(cfg, sc.state, p, nb.idx), nb, p, 0) for p in params]
+    carry = stack([initial_carry(cfg, sc.state, p, nb.idx) for p in params])
+    nbs = stack([nb] * 3)
+    c, nbs, flags, _ = jax.jit(make_chunk(cfg, search, n_blocks, members=True))(
+        carry, nbs, stack(params), 0)
+    assert np.asarray(flags).tolist() == [0, 0, 0]
+    ref = np.asarray(nbs.reference_position)  # the last build's positions: ...
+    assert not np.array_equal(np.asarray(nb.reference_position), ref[0])  # rebuilt ...
+    assert all(np.array_equal(ref[0], ref[k]) for k in (1, 2))  # ... once, shared
+    assert not np.array_equal(np.asarray(c.state.x[0]), np.asarray(c.state.x[2]))
+    for k in range(3):
+        for name in ("x", "v", "rho"):
+            np.testing.assert_allclose(np.asarray(getattr(c.state, name)[k]),
+                                       np.asarray(getattr(alone[k][0].state, name)),
+                                       rtol=1e-10, atol=1e-12, err_msg=name)
+    assert not np.allclose(np.asarray(c.state.v[0]), np.asarray(c.state.v[2]), rtol=1e-6)
 
 
 @pytest.mark.parametrize("batch", [1, 2])

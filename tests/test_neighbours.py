@@ -79,6 +79,69 @@ def test_forced_rebuild_lists_the_same_pairs_as_an_update(fmt):
     assert _brute(x2, cfg, rc) == reb
 
 
+
+def _members(search, nbrs, xs):
+    """rebuild_members for positions xs (M, N, d), from nbrs broadcast to M members."""
+    import jax
+    b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(xs),) + a.shape), nbrs)
+    return jax.jit(search.rebuild_members)(jnp.asarray(xs), b)
+
+
+def _member(nbrs, i):
+    import jax
+    return jax.tree_util.tree_map(lambda a: a[i], nbrs)
+
+
+@pytest.mark.parametrize("fmt", ["sparse", "dense"])
+def test_members_close_together_share_one_list_that_holds_each_members_pairs(fmt):
+    """A sweep's members within skin/8 of one another get one list, built from the
+    member nearest their mean (here the unperturbed one, in the middle), as every
+    member's list and reference position; it holds every pair within kappa h_max at
+    each member's own positions, and still does after each member moves on by up to
+    skin/2 from the reference (the list's validity, checked by every step)."""
+    rng = np.random.default_rng(11)
+    skin, n = 0.03, 300
+    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True),
+                  neighbour_format=fmt, skin=skin)
+    x = rng.uniform(0, 1, (n, 2))
+    search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(jnp.asarray(x))
+    step = lambda k: k * rng.uniform(-1, 1, x.shape) / np.sqrt(2)  # noqa: E731  |.| < k
+    xs = np.stack([np.mod(x + step(0.9 * skin / 8) * s, 1.0) for s in (1, 1, 0, -1, -1)])
+    xs[2] = x
+    out = _members(search, nbrs, xs)
+    idx = np.asarray(out.idx)
+    assert all(np.array_equal(idx[0], idx[m]) for m in range(5))
+    ref = np.asarray(out.reference_position)
+    np.testing.assert_array_equal(ref, np.broadcast_to(np.asarray(search.shift(x)), ref.shape))
+    for m in range(5):
+        assert _brute(xs[m], cfg) <= _listed(_member(out, m), n, fmt), m
+        on = np.mod(x + step(0.95 * skin / 2), 1.0)  # within skin/2 of the reference
+        assert _brute(on, cfg) <= _listed(_member(out, m), n, fmt), m
+    assert not np.any(np.asarray(out.did_buffer_overflow))
+
+
+@pytest.mark.parametrize("fmt", ["sparse", "dense"])
+def test_members_apart_get_lists_of_their_own(fmt):
+    """One member more than skin/8 from the others: every member gets its own build,
+    the same pairs as a rebuild for its positions alone, its own reference position."""
+    rng = np.random.default_rng(12)
+    skin, n = 0.03, 300
+    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True),
+                  neighbour_format=fmt, skin=skin)
+    x = rng.uniform(0, 1, (n, 2))
+    search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(jnp.asarray(x))
+    xs = np.stack([x, x, x])
+    xs[1, 7] = np.mod(x[7] + [0.3 * skin, 0.0], 1.0)  # one particle, past skin/8
+    out = _members(search, nbrs, xs)
+    for m in range(3):
+        own = search.rebuild(jnp.asarray(xs[m]), nbrs)
+        assert _listed(_member(out, m), n, fmt) == _listed(own, n, fmt), m
+        np.testing.assert_array_equal(np.asarray(out.reference_position[m]),
+                                      np.asarray(search.shift(jnp.asarray(xs[m]))))
+
+
 def test_overflow_is_flagged_and_capacity_grows():
     rng = np.random.default_rng(3)
     cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True), skin=0.01)
