@@ -157,7 +157,7 @@ def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
     at the end of a frame, for the first ``m`` members."""
     st, rates, aux, p = jax.tree_util.tree_map(lambda a: np.asarray(a)[:m],
                                                (carry.state, carry.rates, carry.aux, prm_b))
-    return dt / timestep.member_limits(st, p, rates, aux, cfg)
+    return dt / timestep.member_limits(st, p, rates, aux, cfg).astype(float)
 
 
 #: pair slots (particles x neighbour capacity) one vmapped batch of members may hold on
@@ -238,7 +238,7 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
     argument is the scene's :class:`jaxsph.initial.Recipe`, and each member starts from
     the state its own constants give); frame(carry, nbrs, params,
     step0) -> (carry, nbrs, flags, first flagged step (-1: none), wall crossings,
-    summaries), the summaries
+    summaries, dt over each member's time-step limit), the summaries
     ``SUMMARIES[observable]`` with ``ref`` (:func:`summary_reference`); sharding: the
     members' NamedSharding over ``devices`` (None on one device)."""
     init, _, _ = simulate.make_step(cfg)
@@ -256,7 +256,12 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
     def frame(carry, nb, p, step0):
         carry, nb, f, bad = chunk(carry, nb, p, step0)
         wall = jax.vmap(lambda s: _wall_crossing(s, cfg))(carry.state)
-        return carry, nb, f, bad, wall, jax.vmap(lambda s, q: summ(s, q, ref))(carry.state, p)
+        # dt over each member's own time-step limit, here rather than on the host: the
+        # fields' copies to the host took 3 to 5 ms of a 30 ms frame (32 members, N = 100)
+        ratio = p.dt / timestep.member_limits(carry.state, p, carry.rates, carry.aux, cfg,
+                                              jnp)
+        return (carry, nb, f, bad, wall, jax.vmap(lambda s, q: summ(s, q, ref))(carry.state, p),
+                ratio)
 
     # the initial state and list are arguments, not constants: as constants XLA folded
     # the members' first right-hand side at compile time (3.6 s for 32 Sod members)
@@ -429,8 +434,10 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     k = 0
     while k < sc.n_frames:
         with neighbours.quiet():
-            c1, nb1, f, fb, w, s = vframe(carry, nbb, prm_b, k * spf)
-        f = np.asarray(f)  # (the rest is read back only where a member is flagged)
+            c1, nb1, f, fb, w, s, ratio = vframe(carry, nbb, prm_b, k * spf)
+        # the per-member results in one read (each sharded array read alone cost about
+        # 0.4 ms); the fields stay on the device unless a frame is kept
+        f, fb, w, s, ratio = jax.device_get((f, fb, w, s, ratio))
         cap = nbb.idx.shape[-1]
         # only members clean until this frame decide a retry (one flagged before runs on
         # as it is), and a cell list that overflowed on a member gone non-finite does not:
@@ -475,12 +482,11 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             continue
         carry, nbb = c1, nb1
         if np.any(f):
-            fb = np.asarray(fb)
             first_bad = np.where((first_bad < 0) & (fb >= 0), fb, first_bad)
         flags |= f
-        dt_ratio = np.maximum(dt_ratio, _dt_ratios(carry, prm_b, dt, m, cfg))
-        wall |= np.asarray(w)
-        summary = np.asarray(s)
+        dt_ratio = np.maximum(dt_ratio, np.asarray(ratio, float)[:m])
+        wall |= w
+        summary = s
         if keep_frames:
             frames.append(take(carry))
         k += 1

@@ -18,6 +18,8 @@ in one pass over all of them.
 """
 from __future__ import annotations
 
+import contextlib
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -35,36 +37,40 @@ def limits(state, params, rates, aux, cfg) -> dict:
             limiting_particles(state, params, rates, aux, cfg).items()}
 
 
-def _per_particle(h, a, c, rho, alpha, beta, mu_max, mu):
+def _per_particle(h, a, c, rho, alpha, beta, mu_max, mu, xp=np):
     """Each criterion's dt limit per particle (inf where it does not apply) and the
     quantity behind it, as (limits array, {name: array}) pairs keyed by criterion.
-    The constants are scalars, or (M, 1) columns against (M, N) fields (members)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        force = np.where(a > 0, 0.4 * np.sqrt(h / np.where(a > 0, a, 1.0)), np.inf)
+    The constants are scalars, or (M, 1) columns against (M, N) fields (members);
+    ``xp``: NumPy on the host, or jax.numpy inside a compiled program."""
+    quiet = np.errstate(divide="ignore", invalid="ignore") if xp is np else \
+        contextlib.nullcontext()
+    with quiet:
+        force = xp.where(a > 0, 0.4 * xp.sqrt(h / xp.where(a > 0, a, 1.0)), xp.inf)
         den = c + 0.6 * (alpha * c + beta * mu_max)
-        cv = np.where(den > 0, 0.25 * h / np.where(den > 0, den, 1.0), np.inf)
-        morris = np.where(mu > 0, 0.125 * rho * h**2 / np.where(mu > 0, mu, 1.0), np.inf)
+        cv = xp.where(den > 0, 0.25 * h / xp.where(den > 0, den, 1.0), xp.inf)
+        morris = xp.where(mu > 0, 0.125 * rho * h**2 / xp.where(mu > 0, mu, 1.0), xp.inf)
     return {"force": (force, {"|dv/dt|": a, "h": h}),
             "cfl_viscous": (cv, {"c": c, "h": h,
-                                 "max mu_ij": np.broadcast_to(mu_max, np.shape(h))}),
+                                 "max mu_ij": xp.broadcast_to(mu_max, xp.shape(h))}),
             "morris": (morris, {"rho": rho, "h": h})}
 
 
-def member_limits(state, params, rates, aux, cfg) -> np.ndarray:
+def member_limits(state, params, rates, aux, cfg, xp=np):
     """(M,): each member's smallest limit (the minimum of :func:`limits`' values) for
     fields with a leading member axis, all members in one pass (a sweep's per-frame
-    re-check: a loop over 32 members took 5 ms a frame at N = 100)."""
-    fluid = np.asarray(state.kind) == 0  # (M, N)
-    col = lambda v: np.asarray(v).reshape(-1, 1)  # noqa: E731  (M,) -> (M, 1)
+    re-check: a loop over 32 members took 5 ms a frame at N = 100).  ``xp=jax.numpy``
+    computes it inside a compiled program (a sweep's frame), on the device."""
+    fluid = xp.asarray(state.kind) == 0  # (M, N)
+    col = lambda v: xp.reshape(xp.asarray(v), (-1, 1))  # noqa: E731  (M,) -> (M, 1)
     av = "artificial_viscosity" in cfg.effects
-    per = _per_particle(np.asarray(aux.h), np.linalg.norm(np.asarray(rates.dv), axis=-1),
-                        np.asarray(aux.c), np.asarray(aux.rho),
+    per = _per_particle(xp.asarray(aux.h), xp.linalg.norm(xp.asarray(rates.dv), axis=-1),
+                        xp.asarray(aux.c), xp.asarray(aux.rho),
                         col(params.alpha) if av else 0.0, col(params.beta) if av else 0.0,
                         col(aux.mu_max),
-                        col(params.mu) if "physical_viscosity" in cfg.effects else 0.0)
-    lims = [np.min(np.where(fluid, lim, np.inf), axis=-1, initial=np.inf)
+                        col(params.mu) if "physical_viscosity" in cfg.effects else 0.0, xp)
+    lims = [xp.min(xp.where(fluid, lim, xp.inf), axis=-1, initial=xp.inf)
             for lim, _ in per.values()]
-    return np.min(np.stack(lims), axis=0).astype(float)
+    return xp.min(xp.stack(lims), axis=0)
 
 
 def limiting_particles(state, params, rates, aux, cfg) -> dict:
