@@ -12,8 +12,9 @@ devices, the member batch size it picks, ``run_sweep(member_batch=0)``), the sam
 device, and on one device with all members in one vmapped batch, against sequential runs
 (on one device); both sides compile
 once (the sequential side reuses one compiled chunk: mu is traced); times exclude
-compilation.  Second table: one right-hand side, one member / vmapped / the members as
-one flat system (the most batching the pair pass can give on this machine).  --loop:
+compilation.  Second table: one time step inside a scan (no rebuilds, no per-call
+dispatch), per member: one member / the sweep's batch vmapped / all members vmapped /
+the members as one flat system (the most batching the arithmetic can give).  --loop:
 compile included, one process, a new ``Simulation`` per member (a Python loop over the
 public API; the first compiles, the others reuse its memoised programs).  --processes:
 one ``jaxsph sweep`` against one ``jaxsph run`` per member.
@@ -92,21 +93,25 @@ def measure(case, extra, members, t_end, repeat=3):
             r_1.run_s, r_all.run_s, t_seq, one.run_s, err)
 
 
-def rhs_ceiling(dx, members, repeat=5):
-    """One right-hand side (ms): one member; ``members`` members vmapped; the same
+def step_ceiling(dx, members, batch, repeat=5, n_steps=30):
+    """One time step inside a scan of ``n_steps`` (fixed list: no rebuilds, no per-call
+    dispatch), us per member: one member; ``batch`` and ``members`` members vmapped; the
     members as one flat system of members * N particles (neighbour indices offset by
-    member * N), the most any batching of the pair pass could give."""
+    member * N), the most any batching of the arithmetic could give.  On one device."""
     from jaxsph import neighbours
-    from jaxsph.rhs import make_rhs
+    from jaxsph.simulate import initial_carry, make_step
     sc = scene.load("cases/taylor_green_2d.toml", [f"block.0.dx={dx}"])
     cfg, n = sc.cfg, sc.n_particles
     search = neighbours.make(cfg, warn=False)
-    nb = neighbours.allocate_with_room(search, sc.state.x, 1.5)
-    rhs = make_rhs(cfg)
-    dv = lambda s, p, i: rhs(s, p, i)[0].dv  # noqa: E731
-    bcast = lambda t: jax.tree_util.tree_map(  # noqa: E731
-        lambda a: jnp.broadcast_to(a, (members,) + a.shape), t)
+    nb = neighbours.allocate_with_room(search, sc.state.x, 1.25)
+    _, step, _ = make_step(cfg)
     idx = nb.idx
+
+    def scan(c, i, p):
+        return jax.lax.scan(lambda c, _: (step(c, i, p), None), c, None, length=n_steps)[0]
+
+    bcast = lambda t, b: jax.tree_util.tree_map(  # noqa: E731
+        lambda a: jnp.broadcast_to(a, (b,) + a.shape), t)
     if cfg.neighbour_format == "dense":  # (N, K) rows of j
         off = (jnp.arange(members) * n)[:, None, None]
         idx_f = jnp.where(idx[None] < n, idx[None] + off, members * n).reshape(members * n, -1)
@@ -115,22 +120,25 @@ def rhs_ceiling(dx, members, repeat=5):
         idx_f = jnp.stack([jnp.where(q[None] < n, q[None] + off, members * n).reshape(-1)
                            for q in idx])
     flat = jax.tree_util.tree_map(lambda a: jnp.concatenate([a] * members), sc.state)
+    carry = initial_carry(cfg, sc.state, sc.params, idx)
+    carry_f = initial_carry(cfg, flat, sc.params, idx_f)
 
-    def best(f, *args, n_call=20):
+    def best(f, *args):
         jax.block_until_ready(f(*args))
         ts = []
         for _ in range(repeat):
             t = time.perf_counter()
-            for _ in range(n_call):
-                r = f(*args)
-            jax.block_until_ready(r)
-            ts.append((time.perf_counter() - t) / n_call)
-        return 1e3 * min(ts)
+            jax.block_until_ready(f(*args))
+            ts.append(time.perf_counter() - t)
+        return 1e6 * min(ts) / n_steps
 
-    t1 = best(jax.jit(dv), sc.state, sc.params, idx, n_call=100)
-    tv = best(jax.jit(jax.vmap(dv)), bcast(sc.state), bcast(sc.params), bcast(idx))
-    tf = best(jax.jit(dv), flat, sc.params, idx_f)
-    return n, t1, tv, tf
+    t1 = best(jax.jit(scan), carry, idx, sc.params)
+    vm = jax.jit(jax.vmap(scan))
+    tb = best(vm, bcast(carry, batch), bcast(idx, batch), bcast(sc.params, batch)) / batch
+    tv = best(vm, bcast(carry, members), bcast(idx, members),
+              bcast(sc.params, members)) / members
+    tf = best(jax.jit(scan), carry_f, idx_f, sc.params) / members
+    return n, t1, tb, tv, tf
 
 
 def api_loop(dx, members, t_end):
@@ -214,9 +222,12 @@ def main():
 
     header()
 
+    batches = []
+
     def row(case, extra, t_end=None):
         n, steps, t_vm, b, t_1, t_all, t_seq, t_one, err = measure(
             case, extra, a.members, t_end or a.t_end, a.repeat)
+        batches.append(b)
         print(f"| {case} | {n} | {steps} | {t_vm:.3f} | {b} | {t_1:.3f} | {t_all:.3f} | "
               f"{t_seq:.3f} | {t_one:.4f} | {t_seq / t_vm:.2f}x | {t_seq / t_1:.2f}x | "
               f"{t_seq / t_all:.2f}x | {err:.1e} |", flush=True)
@@ -226,14 +237,15 @@ def main():
     print(f"Times exclude compilation (fastest of {a.repeat}); the sequential runs reuse "
           "one compiled chunk.")
     print()
-    print("One right-hand side, ms (fastest of 5): what batching the pair pass can give")
-    print(f"| N | one member | {a.members} vmapped | {a.members} as one flat system | "
-          "sequential / vmapped | sequential / flat |")
-    print("|---|---|---|---|---|---|")
-    for dx in a.dx:
-        n, t1, tv, tf = rhs_ceiling(dx, a.members)
-        print(f"| {n} | {t1:.3f} | {tv:.2f} | {tf:.2f} | {a.members * t1 / tv:.2f}x | "
-              f"{a.members * t1 / tf:.2f}x |")
+    print(f"One time step inside a scan of 30 (fixed list, fastest of 5), us per member, "
+          f"on one device: what batching the arithmetic can give")
+    print(f"| N | one member | B vmapped | {a.members} vmapped | {a.members} as one flat "
+          f"system | one / B vmapped | one / {a.members} vmapped | one / flat |")
+    print("|---|---|---|---|---|---|---|---|")
+    for dx, b in zip(a.dx, batches):
+        n, t1, tb, tv, tf = step_ceiling(dx, a.members, b)
+        print(f"| {n} | {t1:.1f} | {tb:.1f} (B = {b}) | {tv:.1f} | {tf:.1f} | {t1 / tb:.2f}x | "
+              f"{t1 / tv:.2f}x | {t1 / tf:.2f}x |")
     if a.loop:
         print()
         print(f"| N | `run_sweep` s | {a.members} x `Simulation(...).run()` s | speed-up |")

@@ -3,6 +3,10 @@
 Members differ only in :class:`jaxsph.state.Params` values (traced), so one compiled
 chunk serves all of them; they share one neighbour-list capacity (allocated from the
 common initial state with room ``capacity_factor``) and each carries its own list.
+The members of a batch rebuild their lists together, as one build shared by all of them
+while they stay within skin/8 of one another
+(:meth:`jaxsph.neighbours.NeighbourSearch.rebuild_members`), which a loop of single runs
+cannot do: at Taylor-Green N = 400 one build costs about four right-hand sides.
 A frame in which some member's neighbour list overflows is run again for all members
 with a larger shared capacity (and cell lists with more room), and one in which a
 particle moved more than half the skin within a block is run again with blocks half
