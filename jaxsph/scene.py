@@ -565,7 +565,8 @@ def _build(raw: dict, file: str) -> Scene:
         # a repulsive wall block's line is its particles: the nearest fluid particle
         # within kappa h_max (the farthest a pair is sure to be in the neighbour list)
         for i in rep_blocks:
-            d = _min_distance(fl, blocks[i].x, kappa * h_max)
+            d = _min_distance(fl, blocks[i].x, kappa * h_max,
+                              (lo, hi, periodic))
             if d is not None:
                 gaps.append((d, f"the particles of block[{i}] ({blocks[i].name!r})"))
         gap, where = min(gaps) if gaps else (None, "")
@@ -750,11 +751,20 @@ def _cell_pairs(a, b, r: float):
             yield i, order[np.repeat(s, n) + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)]
 
 
-def _min_distance(a, b, r: float):
+def _min_distance(a, b, r: float, box=None):
     """The smallest distance |a_i - b_j| below ``r`` between two point sets, or None when
-    no pair is that close (:func:`_cell_pairs`)."""
+    no pair is that close (:func:`_cell_pairs`).  ``box`` = (lo, hi, periodic): on a
+    periodic axis the minimum image counts (b's points within r of a face are also
+    taken one period over, corners included)."""
     if not len(a) or not len(b):
         return None
+    if box is not None:
+        lo, hi, periodic = box
+        for ax in (k for k, p in enumerate(periodic) if p):
+            shift = np.zeros(b.shape[1])
+            shift[ax] = hi[ax] - lo[ax]
+            b = np.concatenate([b, b[b[:, ax] < lo[ax] + r] + shift,
+                                b[b[:, ax] > hi[ax] - r] - shift])
     best = min((float(np.min(np.linalg.norm(a[i] - b[j], axis=1)))
                 for i, j in _cell_pairs(a, b, r)), default=np.inf)
     return best if best < r else None

@@ -415,6 +415,25 @@ def test_min_distance_matches_all_pairs():
             assert (got is None) if d >= r else got == pytest.approx(d, rel=1e-12)
 
 
+def test_min_distance_takes_the_minimum_image_on_periodic_axes():
+    """A wall block's particles near one face of a periodic axis are close to fluid near
+    the other face: the minimum image, against all pairs by brute force, with the
+    corners of two periodic axes; a non-periodic axis keeps plain distances."""
+    from jaxsph.scene import _min_distance
+    rng = np.random.default_rng(1)
+    for periodic, b_lo in (((True, False), (0.93, 0.0)), ((True, True), (0.93, 0.93))):
+        L = np.array([1.0, 1.0])
+        a = rng.uniform(0.0, 0.08, (50, 2))  # near the lower faces
+        b = rng.uniform(b_lo, np.add(b_lo, 0.07), (40, 2))  # close through the upper ones
+        d = a[:, None] - b[None]
+        per = np.array(periodic)
+        d = np.where(per, d - L * np.round(d / L), d)
+        want = np.min(np.linalg.norm(d, axis=-1))
+        got = _min_distance(a, b, 0.3, ((0.0, 0.0), (1.0, 1.0), periodic))
+        assert got == pytest.approx(want, rel=1e-12)
+        assert want < np.min(np.linalg.norm(a[:, None] - b[None], axis=-1))
+
+
 @pytest.mark.parametrize("shape, boundary, rows", [("frame", "dummy", 3),
                                                     ("surface", "repulsive", 1)])
 def test_a_1d_wall_without_sides_closes_both_ends(shape, boundary, rows):
