@@ -87,6 +87,16 @@ def _members(search, nbrs, xs):
     return jax.jit(search.rebuild_members)(jnp.asarray(xs), b)
 
 
+def _periodic_box(rng, fmt):
+    """(skin, n, cfg, x, search, list): 300 random particles in a periodic unit square."""
+    skin, n = 0.03, 300
+    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True),
+                  neighbour_format=fmt, skin=skin)
+    x = rng.uniform(0, 1, (n, 2))
+    search = neighbours.make(cfg, warn=False)
+    return skin, n, cfg, x, search, search.allocate(jnp.asarray(x))
+
+
 def _member(nbrs, i):
     import jax
     return jax.tree_util.tree_map(lambda a: a[i], nbrs)
@@ -100,12 +110,7 @@ def test_members_close_together_share_one_list_that_holds_each_members_pairs(fmt
     each member's own positions, and still does after each member moves on by up to
     skin/2 from the reference (the list's validity, checked by every step)."""
     rng = np.random.default_rng(11)
-    skin, n = 0.03, 300
-    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True),
-                  neighbour_format=fmt, skin=skin)
-    x = rng.uniform(0, 1, (n, 2))
-    search = neighbours.make(cfg, warn=False)
-    nbrs = search.allocate(jnp.asarray(x))
+    skin, n, cfg, x, search, nbrs = _periodic_box(rng, fmt)
     step = lambda k: k * rng.uniform(-1, 1, x.shape) / np.sqrt(2)  # noqa: E731  |.| < k
     xs = np.stack([np.mod(x + step(0.9 * skin / 8) * s, 1.0) for s in (1, 1, 0, -1, -1)])
     xs[2] = x
@@ -126,12 +131,7 @@ def test_members_apart_get_lists_of_their_own(fmt):
     """One member more than skin/8 from the others: every member gets its own build,
     the same pairs as a rebuild for its positions alone, its own reference position."""
     rng = np.random.default_rng(12)
-    skin, n = 0.03, 300
-    cfg = cfg_for(dim=2, lo=0.0, hi=1.0, h=0.05, periodic=(True, True),
-                  neighbour_format=fmt, skin=skin)
-    x = rng.uniform(0, 1, (n, 2))
-    search = neighbours.make(cfg, warn=False)
-    nbrs = search.allocate(jnp.asarray(x))
+    skin, n, cfg, x, search, nbrs = _periodic_box(rng, fmt)
     xs = np.stack([x, x, x])
     xs[1, 7] = np.mod(x[7] + [0.3 * skin, 0.0], 1.0)  # one particle, past skin/8
     out = _members(search, nbrs, xs)
