@@ -444,7 +444,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         ref, flags = jax.jit(predict)({**theta0, **truth})
         if int(flags):
             raise CalibrationError(f"the twin run tripped guard flags {int(flags)} "
-                                   f"({describe_flags(int(flags))}): its reference would be "
+                                   f"({describe_flags(int(flags), cfg)}): its reference would be "
                                    f"that failed run's output{_guard_advice(int(flags))}",
                                    file=file, key="reference.twin")
         values_ref = np.asarray(ref)

@@ -154,6 +154,7 @@ class SweepResult:
     #: count of a run (time = step x dt)
     first_bad: np.ndarray = None
     dt: float = 0.0
+    cfg: object = None  # the configuration at the end (flags are described against it)
 
 
 def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
@@ -507,7 +508,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     times = np.arange(k + 1) * sc.t_frame  # k < n_frames when interrupted
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
-                       first_bad=first_bad[:m], dt=dt,
+                       first_bad=first_bad[:m], dt=dt, cfg=cfg,
                        summary=summary[:m], observable=observable,
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
@@ -528,7 +529,7 @@ DT_TOLERANCE = 1e-6
 
 
 def member_flags(r: SweepResult, i: int) -> str:
-    parts = [simulate.describe_flags(int(r.flags[i]))] if r.flags[i] else []
+    parts = [simulate.describe_flags(int(r.flags[i]), r.cfg)] if r.flags[i] else []
     if parts and r.first_bad is not None and r.first_bad[i] >= 0:
         parts[0] = (f"from step {int(r.first_bad[i])} (t = {r.first_bad[i] * r.dt:.6g}): "
                     + parts[0])

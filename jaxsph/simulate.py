@@ -51,7 +51,7 @@ FLAGS = {OVERFLOW: "neighbour-list overflow",
          SKIN: "particle moved more than half the skin within a block",
          H_RANGE: "smoothing length above h_max (kappa h beyond the neighbour cut-off) or "
                   "h_factor at most 1/kappa (kappa h within dx: no neighbour), or a "
-                  "repulsive wall's r0 beyond kappa h_max",
+                  "repulsive wall's r0 beyond kappa h_max",  # (_param_flags)
          CROSSING: "fluid particle crossed a wall",
          RHO_RANGE: "fluid density outside the scene's guards.density_range",
          NEGATIVE_U: "negative internal energy",
@@ -79,8 +79,17 @@ def default_neighbour_growth(cfg) -> float:
     return MAX_NEIGHBOUR_GROWTH["liquid" if cfg.eos in eos_mod.WEAKLY_COMPRESSIBLE else "gas"]
 
 
-def describe_flags(flags: int) -> str:
-    return ", ".join(msg for bit, msg in FLAGS.items() if flags & bit) or "none"
+#: the H_RANGE clause a configuration without repulsive walls cannot trip
+_R0_CLAUSE = ", or a repulsive wall's r0 beyond kappa h_max"
+
+
+def describe_flags(flags: int, cfg: Config | None = None) -> str:
+    """The guard flags in words (:data:`FLAGS`).  With ``cfg``, H_RANGE names only what can
+    set it there: the repulsive walls' r0 only where the scene has repulsive walls."""
+    text = dict(FLAGS)
+    if cfg is not None and not walls.repulsive_codes(cfg):
+        text[H_RANGE] = text[H_RANGE].replace(_R0_CLAUSE, "")
+    return ", ".join(msg for bit, msg in text.items() if flags & bit) or "none"
 
 
 class SimulationError(RuntimeError):
@@ -962,7 +971,8 @@ class Simulation:
         extra = [f" ({why})" if why else "" for why in self._reasons(state, idx, flags)]
         plist = "; ".join(f"#{i} at {np.array2string(p, precision=4)}{e}"
                           for i, p, e in zip(idx, pos, extra))
+        what = describe_flags(flags, self.cfg)
         raise SimulationError(
-            f"run stopped at step {first_bad} (t = {t:.6g}): {describe_flags(flags)}; "
+            f"run stopped at step {first_bad} (t = {t:.6g}): {what}; "
             f"{int(bad.sum())} particle(s): {plist}. The last good frame is in the output.",
-            step=first_bad, time=t, quantity=describe_flags(flags), particles=tuple(int(i) for i in idx))
+            step=first_bad, time=t, quantity=what, particles=tuple(int(i) for i in idx))

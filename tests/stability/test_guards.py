@@ -474,3 +474,17 @@ def test_a_report_replays_the_frame_to_the_failing_step_exactly():
         np.testing.assert_allclose(got, plain[s - 1], rtol=0, atol=1e-12)
         if s < spf:
             assert np.max(np.abs(got - plain[s])) > 1e-9
+
+
+def test_the_h_range_flag_names_a_walls_r0_only_where_the_scene_has_repulsive_walls():
+    """H_RANGE is shared by three causes (_param_flags); with the configuration, the words
+    drop the repulsive walls' r0 where the scene has none."""
+    from jaxsph.scene import load
+    from jaxsph.simulate import H_RANGE, describe_flags
+    plain = load("cases/sod_shock_tube_1d.toml").cfg
+    assert "r0" in describe_flags(H_RANGE)
+    assert "r0" not in describe_flags(H_RANGE, plain)
+    assert describe_flags(H_RANGE, plain).startswith("smoothing length above h_max")
+    from test_walls import REPULSIVE_FLOOR, TANK
+    walled = loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR), file="w.toml").cfg
+    assert describe_flags(H_RANGE, walled) == describe_flags(H_RANGE)
