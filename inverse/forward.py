@@ -13,7 +13,8 @@ adjoint makes the same trade). On the 2-core CPU (``benchmarks/gradients.py``, N
 float32) one constant took 2.6x to 2.7x the forward run at 0.021 GiB for any T,
 against 3.4x to 3.8x (``step``, memory linear in T) and 4.4x to 4.5x (``nested``,
 sqrt(T)) in reverse mode (N = 10,000: 2.5x to 3.0x at 0.083 GiB, against 3.9x to 4.6x
-and 4.2x to 5.8x); since 12-23 ``nested`` takes 3.9x to 4.2x (README, 'Gradient cost').
+and 4.2x to 5.8x); since 12-23 ``nested`` takes 3.9x to 4.3x, and with the pair passes
+in tiles one constant takes 1.9x at N = 10,000 (0.023 GiB; README, 'Gradient cost').
 For two or more constants reverse mode is the faster one.
 
 :func:`forward_mode` wraps a loss so that ``jax.grad`` (and so every optax optimiser, the
