@@ -15,7 +15,20 @@ against 3.4x to 3.8x (``step``, memory linear in T) and 4.4x to 4.5x (``nested``
 sqrt(T)) in reverse mode (N = 10,000: 2.5x to 3.0x at 0.083 GiB, against 3.9x to 4.6x
 and 4.2x to 5.8x); since 12-23 ``nested`` takes 3.9x to 4.3x, and with the pair passes
 in tiles one constant takes 1.9x at N = 10,000 (0.023 GiB; README, 'Gradient cost').
-For two or more constants reverse mode is the faster one.
+The tangents of several constants share one primal run (vmapped over the basis), so two
+cost less than twice one; measured 12-24 (paired rounds, median of 3; ``nested`` for
+reverse mode):
+
+=====================================  ========  =========  ===========  =========
+case                                   1 const.  2 const.   3 const.     reverse
+=====================================  ========  =========  ===========  =========
+Taylor-Green N = 2,500, T = 300        2.35x     3.05x      4.87x        3.60x
+Taylor-Green N = 10,000, T = 99        1.87x     2.59x      4.24x        3.56x
+Sod tube (float64, 980), T = 297       4.11x     7.26x      16.31x       9.05x
+=====================================  ========  =========  ===========  =========
+
+So forward mode is the faster one up to two constants (:data:`FORWARD_UP_TO`), and
+reverse mode from three on.
 
 :func:`forward_mode` wraps a loss so that ``jax.grad`` (and so every optax optimiser, the
 L-BFGS line search included) gets its gradient this way.
@@ -28,7 +41,7 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-__all__ = ["value_and_jacfwd", "forward_mode", "MODES", "pick"]
+__all__ = ["value_and_jacfwd", "forward_mode", "MODES", "pick", "FORWARD_UP_TO"]
 
 #: how a fit differentiates its loss: 'reverse' (jax.grad through the checkpointed run)
 #: or 'forward' (one jvp per fitted constant, :func:`forward_mode`)
@@ -76,7 +89,11 @@ def forward_mode(f: Callable) -> Callable:
     return g
 
 
+#: fits of at most this many scalars take forward mode by default (module docstring)
+FORWARD_UP_TO = 2
+
+
 def pick(n_constants: int) -> str:
     """The faster mode for a fit of ``n_constants`` scalars (measured, module docstring):
-    forward for one, reverse for more."""
-    return "forward" if n_constants == 1 else "reverse"
+    forward up to :data:`FORWARD_UP_TO`, reverse for more."""
+    return "forward" if n_constants <= FORWARD_UP_TO else "reverse"

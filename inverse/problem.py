@@ -532,8 +532,9 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
 
 def _gradient_mode(raw, g, file) -> str:
     """[case] gradient: 'reverse' or 'forward' (:mod:`inverse.forward`); by default
-    forward mode for a single fitted scalar (faster, and its memory does not grow with
-    the run), reverse mode for more, or wherever the file names a checkpoint scheme."""
+    forward mode for up to two fitted scalars (faster, and its memory does not grow with
+    the run; :func:`inverse.forward.pick`), reverse mode for more, or wherever the file
+    names a checkpoint scheme."""
     mode = g("case", "gradient", str, None)
     if mode is not None and mode not in MODES:
         raise CalibrationError(f"unknown mode {mode!r}{suggest(mode, MODES)}", file=file,

@@ -153,7 +153,8 @@ def _write(tmp_path, case_extra="", params='alpha = { initial = 1.0, lower = 0.0
 
 @pytest.mark.parametrize("case_extra,params,mode", [
     ("", "alpha = { initial = 1.0, lower = 0.05 }", "forward"),  # one constant
-    ("", "alpha = 1.0\nbeta = 2.0", "reverse"),  # two
+    ("", "alpha = 1.0\nbeta = 2.0", "forward"),  # two
+    ("", "alpha = 1.0\nbeta = 2.0\ngamma = 1.4", "reverse"),  # three
     ('checkpoint = "nested"\n', "alpha = 1.0", "reverse"),  # a scheme named: reverse mode
     ('gradient = "forward"\n', "alpha = 1.0\nbeta = 2.0", "forward"),  # asked for
     ('gradient = "reverse"\n', "alpha = 1.0", "reverse"),
@@ -174,6 +175,7 @@ def test_a_mode_that_cannot_apply_is_refused(tmp_path, case_extra, match):
         problem.load(_write(tmp_path, case_extra))
 
 
-def test_pick_is_forward_for_one_constant_only():
-    assert [forward.pick(n) for n in (1, 2, 5)] == ["forward", "reverse", "reverse"]
+def test_pick_is_forward_up_to_two_constants():
+    assert [forward.pick(n) for n in (1, 2, 3, 5)] == ["forward", "forward", "reverse",
+                                                       "reverse"]
     np.testing.assert_equal(forward.MODES, ("reverse", "forward"))
