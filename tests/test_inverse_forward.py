@@ -79,11 +79,12 @@ def test_forward_mode_memory_does_not_grow_with_the_run():
     assert f4 - f1 <= 0.05 * (r4 - r1), (f1, f4, r1, r4)
 
 
-def test_a_fit_in_forward_mode_takes_the_reverse_mode_path():
-    """The small twin's alpha (beta at its truth) by L-BFGS, whose line search
+@pytest.mark.parametrize("names", [("alpha",), ("alpha", "beta")])
+def test_a_fit_in_forward_mode_takes_the_reverse_mode_path(names):
+    """The small twin's alpha (beta at its truth), or both, by L-BFGS, whose line search
     differentiates through the wrapped loss too: iterations 0 to 4 give the same
-    iterates, losses and gradient norms in both modes (one constant: a single jvp)."""
-    names = ("alpha",)
+    iterates, losses and gradient norms in both modes (one constant: a single jvp; two:
+    both tangents vmapped over one primal run, the default for two since 12-24)."""
     pb = problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.01})
     theta0 = {n: pb.theta0[n] for n in names}
     fixed = {n: v for n, v in pb.truth.items() if n not in names}
