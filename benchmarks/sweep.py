@@ -12,7 +12,8 @@ devices, the member batch size it picks, ``run_sweep(member_batch=0)``), the sam
 device, and on one device with all members in one vmapped batch, against sequential runs
 (on one device); both sides compile
 once (the sequential side reuses one compiled chunk: mu is traced); times exclude
-compilation.  Second table: one time step inside a scan (no rebuilds, no per-call
+compilation; both run the scene's dt (``fit_dt=False``: a swept alpha would otherwise
+lower the sweep's).  Second table: one time step inside a scan (no rebuilds, no per-call
 dispatch), per member: one member / the sweep's batch vmapped / all members vmapped /
 the members as one flat system (the most batching the arithmetic can give).  --loop:
 compile included, one process, a new ``Simulation`` per member (a Python loop over the
@@ -55,15 +56,16 @@ def measure(case, extra, members, t_end, repeat=3):
     sc = scene.load(path, sets + extra + [f"time.output_every={t_end}"], t_end=t_end)
     vals = np.linspace(lo, hi, members)
     dev1 = jax.devices()[:1]
-    sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False)  # warm caches (imports)
-    r = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False) for _ in range(repeat)),
-            key=lambda x: x.run_s)  # all devices, member batches picked for the machine
-    r_1 = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, devices=dev1)
+    sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False, fit_dt=False)  # warm caches (imports)
+    # all devices, member batches picked for the machine
+    r = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, fit_dt=False)
+             for _ in range(repeat)), key=lambda x: x.run_s)
+    r_1 = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, devices=dev1, fit_dt=False)
                for _ in range(repeat)), key=lambda x: x.run_s)  # one device
     r_all = min((sweep.run_sweep(sc, {name: vals}, keep_frames=False, member_batch=members,
-                                 devices=dev1)
+                                 devices=dev1, fit_dt=False)
                  for _ in range(repeat)), key=lambda x: x.run_s)  # all members at once
-    one = min((sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False, devices=dev1)
+    one = min((sweep.run_sweep(sc, {name: vals[:1]}, keep_frames=False, devices=dev1, fit_dt=False)
                for _ in range(repeat)), key=lambda x: x.run_s)
     # sequential: one Simulation (compiled once; the parameter is traced), run per
     # member, each from its own initial carry (the leapfrog's first rates depend on it)
@@ -151,11 +153,11 @@ def api_loop(dx, members, t_end):
     sets = [f"block.0.dx={dx}", f"time.output_every={t_end}"]
     mus = np.linspace(0.005, 0.05, members)
     sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)
-    sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False)  # imports warm
+    sweep.run_sweep(sc, {"mu": mus[:1]}, keep_frames=False, fit_dt=False)  # imports warm
     clear_caches()
     t = time.perf_counter()
     sc = scene.load("cases/taylor_green_2d.toml", sets, t_end=t_end)
-    sweep.run_sweep(sc, {"mu": mus}, keep_frames=False)
+    sweep.run_sweep(sc, {"mu": mus}, keep_frames=False, fit_dt=False)
     t_sweep = time.perf_counter() - t
     clear_caches()
     t = time.perf_counter()

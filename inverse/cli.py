@@ -4,7 +4,7 @@
                      [--overwrite] [--quiet]
     jaxsph sweep CASE.toml --param alpha=0.1:2.0:32 [--param beta=...] [--set ...]
                  [--t-end T] [--out FILE.h5] [--observable NAME] [--member-batch B]
-                 [--cpu-devices K] [--overwrite] [--quiet]
+                 [--cpu-devices K] [--scene-dt] [--overwrite] [--quiet]
 
 Bad input: one line ``jaxsph: error: ...`` and exit status 2, as ``jaxsph run``.
 """
@@ -54,6 +54,10 @@ def add_parsers(sub):
     s.add_argument("--cpu-devices", type=int, default=0, metavar="K",
                    help="split a CPU into K JAX devices, the members shared out over "
                         "them (0: one per core; 1: one device)")
+    s.add_argument("--scene-dt", action="store_true",
+                   help="keep the scene's automatic dt, set for its own constants (default: "
+                        "lowered to cfl x the strictest member's time-step limit at the "
+                        "start)")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true")
 
@@ -192,16 +196,16 @@ def _sweep(args) -> int:
     if why:
         return _err(why)
     m = len(next(iter(values.values())))
-    header = (f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} particles, "
-              f"{sc.n_frames} frames x {sc.steps_per_frame} steps -> {out}")
+    header = (lambda spf: f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} "  # noqa: E731
+              f"particles, {sc.n_frames} frames x {spf} steps -> {out}")
     # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
     # are written (a second signal abandons it at once)
     with stop_requests() as stops:
         try:
             r = sweep.run_sweep(sc, values, observable=args.observable,
                                 member_batch=args.member_batch, log=log,
-                                interrupted=lambda: bool(stops),
-                                started=lambda: log(header))
+                                interrupted=lambda: bool(stops), fit_dt=not args.scene_dt,
+                                started=lambda spf: log(header(spf)))
         except sweep.SweepError as e:
             return _err(str(e))
         sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)

@@ -15,6 +15,9 @@ flags (bits of :data:`jaxsph.simulate.FLAGS`: non-finite values, ...) plus
 ``wall_crossing`` (a fluid particle inside a wall's no-go box, the run's own CROSSING
 test, :func:`jaxsph.walls.crossing_mask`) are
 reported, not retried: a flagged member's frames after the flag are untrustworthy.
+The members share one dt; an automatic one is lowered to the strictest member's
+time-step limit at the start (:func:`start_dt`), and each member's dt / limit over its
+frames is reported.
 
 With several devices the member axis is split over a 1D mesh ('member') with
 ``NamedSharding`` (members padded to a multiple of the device count), and each device
@@ -155,6 +158,9 @@ class SweepResult:
     first_bad: np.ndarray = None
     dt: float = 0.0
     cfg: object = None  # the configuration at the end (flags are described against it)
+    #: the limit an automatic dt is cfl times in a run of this sweep: the scene's own
+    #: smallest limit, or the strictest member's at the start where smaller (fit_dt)
+    dt_basis: float = math.inf
 
 
 def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
@@ -163,6 +169,57 @@ def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
     st, rates, aux, p = jax.tree_util.tree_map(lambda a: np.asarray(a)[:m],
                                                (carry.state, carry.rates, carry.aux, prm_b))
     return dt / timestep.member_limits(st, p, rates, aux, cfg).astype(float)
+
+
+def _auto_cfl(sc) -> float | None:
+    """cfl where the scene's dt is automatic (dt = cfl x the smallest limit), else None."""
+    t = sc.raw.get("time", {})
+    return float(t.get("cfl", 1.0)) if t.get("dt", "auto") == "auto" else None
+
+
+def _given_dt(sc) -> str:
+    given = sc.raw.get("time", {}).get("dt")
+    return ("time.dt" if not isinstance(given, (int, float)) or given == sc.dt else
+            f"time.dt = {given:g} in whole steps a frame")
+
+
+def _member_words(values: dict, i: int) -> str:
+    return ", ".join(f"{k} = {float(v[i]):.6g}" for k, v in values.items())
+
+
+def start_dt(sc, values: dict, ratio: np.ndarray, fit: bool = True):
+    """The members' shared dt against their time-step limits at the start (``ratio``:
+    (M,) dt / each member's smallest limit): None to keep the scene's dt, or
+    (steps per frame, steps per block, dt, what was done) for an automatic dt lowered to
+    cfl x the smallest limit (``fit``), in whole steps per frame (``plan_steps``).
+
+    A dt the scene file gives that is above a member's limit raises :class:`SweepError`,
+    as ``jaxsph run`` refuses it for one run, unless ``time.allow_dt_above_limit``."""
+    cfl = _auto_cfl(sc)
+    dt = float(sc.dt)
+    worst = int(np.nanargmax(ratio)) if np.any(np.isfinite(ratio)) else None
+    if worst is None:
+        return None
+    limit = dt / float(ratio[worst])
+    if cfl is None:
+        over = np.flatnonzero(ratio > 1 + DT_TOLERANCE)
+        if len(over) and not sc.allow_dt_above_limit:
+            raise SweepError(
+                f"dt = {dt:.6g} ({_given_dt(sc)}) is above the time-step limit of {len(over)} "
+                f"member(s) at the start: member {worst} ({_member_words(values, worst)}) "
+                f"has {limit:.6g} ({float(ratio[worst]):.3g}x); give --set time.dt="
+                f"{_down4(limit):.4g} or lower, drop time.dt for an automatic dt, or set "
+                f"time.allow_dt_above_limit = true")
+        return None
+    if not fit or not cfl * limit < dt * (1 - 1e-12):
+        return None
+    spf, k, dt_new = simulate.plan_steps(sc.t_frame, cfl * limit, sc.cfg.rebuild_every)
+    why = (f"dt lowered from {dt:.6g} to {dt_new:.6g} ({spf} steps a frame, "
+           f"{sc.steps_per_frame} before): cfl {cfl:g} x the smallest member's own "
+           f"time-step limit at the start, member {worst} ({_member_words(values, worst)}, "
+           f"{limit:.6g}), so that each member starts within its own "
+           f"(--scene-dt keeps the scene's)")
+    return spf, k, dt_new, why
 
 
 #: pair slots (particles x neighbour capacity) one vmapped batch of members may hold on
@@ -342,7 +399,7 @@ def check_observable(observable: str, cfg) -> None:
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.25, devices=None, keep_frames: bool = True,
               member_batch: int = 0, log=None, interrupted=None,
-              started=None) -> SweepResult:
+              started=None, fit_dt: bool = True) -> SweepResult:
     """Run the scene ``sc`` for every member of ``values`` (name -> (M,) arrays).
 
     ``capacity_factor``: neighbour capacity over the initial occupancy (grown by 1.5x
@@ -350,8 +407,18 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     vmapped batch on each device (batches run one after another in the same compiled
     program); 0 picks :func:`member_batch_size`.  ``interrupted()`` is asked after every
     frame; when true the sweep ends there, with the frames done (``jaxsph sweep`` on
-    SIGINT / SIGTERM).  ``started()`` is called once the members are checked, before the
-    compilation (``jaxsph sweep`` prints its header there, not above a refusal)."""
+    SIGINT / SIGTERM).  ``started(steps_per_frame)`` is called once the members and
+    their dt are checked, before the frame's compilation (``jaxsph sweep`` prints its
+    header there, not above a refusal).
+
+    The members share one dt.  ``fit_dt``, where the scene's dt is automatic: lowered to
+    cfl x the smallest of the members' own time-step limits at the start (the Monaghan
+    and Morris criteria for each member's state and constants), in whole steps per
+    frame: the dt a run of the strictest member alone starts with.  False keeps the
+    scene's dt, set for its own constants.  A dt the scene file gives that is above a
+    member's limit at the start is refused, as ``jaxsph run`` refuses it for one run,
+    unless ``time.allow_dt_above_limit``.  Either way each member's largest dt / limit
+    over its frames is reported (``dt_ratio``): the flow can tighten a limit later."""
     import time
     check_observable(observable, sc.cfg)
     if member_batch < 0:
@@ -375,8 +442,6 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             why = sc.value_problem(name, float(v))
             if why:
                 raise SweepError(f"--param {why}")
-    if started is not None:
-        started()
     local = -(-m // nd)  # members per device
     batch = member_batch or member_batch_size(local, int(np.prod(nbrs.idx.shape)),
                                               devices[0].platform)
@@ -393,17 +458,38 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     # with the blocks' pressures, a variable h's h_factor) start from their own
     per_member = sc.recipe is not None and bool(set(values) & initial.reads(sc.recipe, cfg))
     ref = summary_reference(observable, cfg, st0)
-    vfirst, frame, sh = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
-                                  tuple(devices), per_member, ref)
+    vfirst, _, sh = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
+                              tuple(devices), per_member, ref)
     put = (lambda tree: tree) if sh is None else (lambda tree: jax.device_put(tree, sh))
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
         carry, nbb = vfirst(prm_b, sc.current_recipe if per_member else st0, nbrs)
+    dt = float(prm0.dt)
+    dt_ratio = _dt_ratios(carry, prm_b, dt, m, cfg)
+    plan = start_dt(sc, values, dt_ratio, fit_dt)  # raises for a given dt above a limit
+    basis = min(sc.limits.values()) if sc.limits else math.inf
+    if fit_dt and np.any(np.isfinite(dt_ratio)):
+        basis = min(basis, dt / float(np.nanmax(dt_ratio)))
+    if plan is not None:
+        spf, k_new, dt, why = plan
+        cfg = cfg.replace(rebuild_every=k_new)
+        dt_ratio = dt_ratio * (dt / float(prm0.dt))
+        prm_b = put(type(prm0)(**{**prm_b.__dict__,
+                                  "dt": jnp.full((mp,), dt, prm0.dt.dtype)}))
+    say = log or (lambda msg: None)
+    if started is not None:
+        started(spf)
+    if plan is not None:
+        say(f"sweep: {why}")
+    t_first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, frame, _ = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
+                            tuple(devices), per_member, ref)
+    with neighbours.quiet():
         # ahead of time, so compile and run times are separate (sharded too)
         vframe = frame.lower(carry, nbb, prm_b, 0).compile()
-    compile_s = time.perf_counter() - t0
-    say = log or (lambda msg: None)
+    compile_s = t_first + time.perf_counter() - t0
     reallocations = 0
     said_overflow = False  # the overflow that cannot be helped, said once
     # the clumping bound of a Simulation (guards.max_neighbour_growth, else the EOS's
@@ -429,8 +515,6 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
             out["energy"] = np.asarray(c.state.u)
         return out
     frames = [take(carry)] if keep_frames else []
-    dt = float(prm0.dt)
-    dt_ratio = _dt_ratios(carry, prm_b, dt, m, cfg)
     flags = np.zeros(mp, np.uint8)
     first_bad = np.full(mp, -1, np.int64)  # each member's first flagged step
     wall = np.zeros(mp, bool)
@@ -489,7 +573,8 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         if np.any(f):
             first_bad = np.where((first_bad < 0) & (fb >= 0), fb, first_bad)
         flags |= f
-        dt_ratio = np.maximum(dt_ratio, np.asarray(ratio, float)[:m])
+        # fmax: a member gone non-finite keeps the ratio it had (NaN would hide it)
+        dt_ratio = np.fmax(dt_ratio, np.asarray(ratio, float)[:m])
         wall |= w
         summary = s
         if keep_frames:
@@ -508,7 +593,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     times = np.arange(k + 1) * sc.t_frame  # k < n_frames when interrupted
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
-                       first_bad=first_bad[:m], dt=dt, cfg=cfg,
+                       first_bad=first_bad[:m], dt=dt, cfg=cfg, dt_basis=basis,
                        summary=summary[:m], observable=observable,
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
@@ -547,28 +632,30 @@ def _down4(v: float) -> float:
 
 
 def dt_advice(r: SweepResult, sc) -> str | None:
-    """What to do when members ran above their own time-step limit (they share the
-    scene's dt, set for its own constants): the setting that divides dt by the worst
-    ratio, which keeps them all within it over the states they went through (time.cfl
-    where the scene's dt is automatic, else time.dt); or None.
+    """What to do when members ran above their own time-step limit (they share one dt,
+    which the flow can carry above a member's limit after the start): the setting that
+    divides the sweep's dt by the worst ratio, which keeps them all within it over the
+    states they went through (time.cfl where the scene's dt is automatic, else time.dt);
+    or None.  A member gone non-finite counts with the ratio it had before.
 
-    An automatic dt is cfl times the scene's smallest limit, lowered to a whole number of
-    steps per frame, so it can sit below cfl x limit (a frame shorter than one such
-    step: dt is the frame).  The advised cfl puts cfl x limit at dt / ratio itself, which
-    the rounding can only lower; cfl / ratio, the earlier advice, left such a dt as it
-    was."""
+    An automatic dt is cfl times a limit (``r.dt_basis``: the scene's smallest, or the
+    strictest member's at the start where the sweep fitted dt to it), lowered to a
+    whole number of steps per frame, so it can sit below cfl x limit (a frame shorter
+    than one such step: dt is the frame).  The advised cfl puts cfl x limit at dt / ratio
+    itself, which the rounding can only lower; cfl / ratio, the earlier advice, left
+    such a dt as it was."""
     if r.dt_ratio is None:
         return None
-    over = r.dt_ratio > 1 + DT_TOLERANCE
+    over = r.dt_ratio > 1 + DT_TOLERANCE  # False where NaN
     if not np.any(over):
         return None
-    worst = float(np.max(r.dt_ratio))
-    t = sc.raw.get("time", {})
-    limit = min(sc.limits.values())
-    if t.get("dt", "auto") == "auto" and math.isfinite(limit):  # dt <= cfl x that limit
-        fix = f"--set time.cfl={_down4(sc.dt / worst / limit):.4g}"
+    worst = float(np.max(r.dt_ratio[over]))
+    dt = r.dt or sc.dt
+    basis = min(min(sc.limits.values(), default=math.inf), r.dt_basis)
+    if _auto_cfl(sc) is not None and math.isfinite(basis):  # dt <= cfl x that limit
+        fix = f"--set time.cfl={_down4(dt / worst / basis):.4g}"
     else:
-        fix = f"--set time.dt={_down4(sc.dt / worst):.4g}"
+        fix = f"--set time.dt={_down4(dt / worst):.4g}"
     return (f"{int(np.sum(over))} member(s) ran above their own time-step limit (up to "
             f"{worst:.3g}x): their frames are not to be trusted; {fix} (dt / {worst:.3g}) "
             f"would keep every member within it")

@@ -111,14 +111,16 @@ def test_sweep_members_start_from_the_state_their_constants_give():
     c0 = float(sc.params.c0)
     r = sweep.run_sweep(sc, {"c0": np.array([c0, 1.5 * c0])})
     assert r.flags.tolist() == [0, 0] and r.mass.shape == (2, sc.n_particles)
+    assert r.dt < sc.dt
     # masses the members share are written once, as jaxsph run's (N,)
     assert sweep._masses(np.ones((3, 4)), 2).shape == (4,)
     for i, c in enumerate((c0, 1.5 * c0)):
         own = load(TANK, sets + [f"eos.c0={c!r}"], t_end=0.005)
         np.testing.assert_allclose(r.mass[i], np.asarray(own.state.m), rtol=1e-14)
-        sim = Simulation(sc.cfg, own.state, dataclasses.replace(own.params, dt=sc.params.dt),
+        # the sweep's dt: lowered to the 1.5 c0 member's limit (fit_dt)
+        sim = Simulation(r.cfg, own.state, dataclasses.replace(own.params, dt=r.dt),
                          t_frame=sc.t_frame, n_frames=sc.n_frames,
-                         steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+                         steps_per_frame=round(sc.t_frame / r.dt), log=lambda m: None)
         s = sim.run()
         np.testing.assert_allclose(r.frames["density"][i, -1], np.asarray(s.rho), rtol=1e-10)
         np.testing.assert_allclose(r.frames["velocity"][i, -1], np.asarray(s.v), atol=1e-10)

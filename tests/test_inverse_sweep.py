@@ -154,7 +154,8 @@ def test_an_overflowing_list_grows_and_the_frame_runs_again():
               ['scene.dtype="float64"', "time.output_every=0.025"], t_end=0.05)
     alphas = np.array([0.05, 0.3])
     msgs = []
-    r = sweep.run_sweep(sc, {"alpha": alphas}, capacity_factor=1.0, log=msgs.append)
+    r = sweep.run_sweep(sc, {"alpha": alphas}, capacity_factor=1.0, log=msgs.append,
+                        fit_dt=False)  # the scene's dt, as the Simulations run
     assert r.reallocations >= 1 and any("overflowed" in m for m in msgs), msgs
     assert r.flags.tolist() == [0, 0]
     for i, a in enumerate(alphas):
@@ -329,17 +330,65 @@ def test_the_dt_advice_holds_where_the_frame_sets_dt():
     sc = load(TG, sets, t_end=0.01)
     assert sc.steps_per_frame == 1 and sc.dt < 0.5 * min(sc.limits.values())
     c0 = {"c0": np.array([10.0, 100.0])}
-    r = sweep.run_sweep(sc, c0, keep_frames=False)
+    r = sweep.run_sweep(sc, c0, keep_frames=False, fit_dt=False)  # the scene's dt
     assert r.dt_ratio[1] > 1.5
     fix = sweep.dt_advice(r, sc).split("--set ")[1].split(" ")[0]
     assert fix.startswith("time.cfl=")
-    held = sweep.run_sweep(load(TG, sets + [fix], t_end=0.01), c0, keep_frames=False)
+    held = sweep.run_sweep(load(TG, sets + [fix], t_end=0.01), c0, keep_frames=False,
+                           fit_dt=False)
     assert np.all(held.dt_ratio <= 1.0 + sweep.DT_TOLERANCE), (fix, held.dt_ratio)
 
 
+def test_an_automatic_dt_is_lowered_to_the_strictest_members_limit():
+    """A c0 = 100 member in a scene set for c0 = 10: the shared automatic dt is the one
+    a run of that member alone picks (cfl x its limit, whole steps a frame), so that
+    member's run is that single run, and no member starts above its limit."""
+    sets = SMALL
+    sc = load(TG, sets, t_end=0.02)
+    r = sweep.run_sweep(sc, {"c0": np.array([10.0, 100.0])}, keep_frames=False)
+    alone = load(TG, sets + ["eos.c0=100"], t_end=0.02)
+    assert alone.dt < 0.5 * sc.dt
+    assert r.dt == pytest.approx(alone.dt, rel=1e-12)
+    assert np.all(r.dt_ratio <= 1.0 + sweep.DT_TOLERANCE), r.dt_ratio
+    sim = Simulation(alone.cfg, alone.state, alone.params, t_frame=alone.t_frame,
+                     n_frames=alone.n_frames, steps_per_frame=alone.steps_per_frame,
+                     log=lambda m: None)
+    s = sim.run()
+    ke = 0.5 * float(np.sum(np.asarray(s.m) * np.sum(np.asarray(s.v) ** 2, 1)))
+    assert r.summary[1] == pytest.approx(ke, rel=1e-10)
+    # a basis for the advice: the strictest member's limit, not the scene's
+    assert r.dt_basis == pytest.approx(min(alone.limits.values()), rel=1e-9)
+
+
+def test_a_given_dt_above_a_members_limit_is_refused_unless_allowed():
+    """time.dt between the c0 = 10 and c0 = 100 limits: refused, naming the member, as
+    ``jaxsph run`` refuses it for that member alone; allowed, it runs at that dt and
+    the member is reported above its limit."""
+    sets = SMALL + ["time.dt=0.002"]
+    c0 = {"c0": np.array([10.0, 100.0])}
+    with pytest.raises(sweep.SweepError, match=r"member 1 \(c0 = 100\).*allow_dt_above"):
+        sweep.run_sweep(load(TG, sets, t_end=0.02), c0, keep_frames=False)
+    with pytest.raises(Exception, match="above the"):
+        load(TG, sets + ["eos.c0=100"], t_end=0.02)
+    sc = load(TG, sets + ["time.allow_dt_above_limit=true"], t_end=0.02)
+    r = sweep.run_sweep(sc, c0, keep_frames=False)
+    assert r.dt == sc.dt and r.dt_ratio[0] <= 1.0 < r.dt_ratio[1]
+
+
+def test_a_member_gone_non_finite_keeps_its_dt_ratio_for_the_advice():
+    """At the scene's dt a c0 = 80 member starts 6.9x above its limit and goes NaN; its
+    ratio stays the one it had (the advice crashed on a NaN maximum)."""
+    sc = load(TG, ["block.0.dx=0.1", "time.output_every=0.05"], t_end=0.1)
+    r = sweep.run_sweep(sc, {"c0": np.array([10.0, 20.0, 80.0])}, keep_frames=False,
+                        fit_dt=False)
+    assert not np.isfinite(r.summary[2]) and r.flags[2]
+    assert np.all(np.isfinite(r.dt_ratio)) and r.dt_ratio[2] > 5.0
+    assert "up to 6.9" in sweep.dt_advice(r, sc)
+
+
 def test_members_report_dt_against_their_own_time_step_limit():
-    """Members share the scene's dt (set for alpha 1, beta 2); one with alpha 6, beta 20
-    runs above its own viscous limit (1.5x) and says so.  The ratio is the one a Simulation with
+    """Members share the scene's dt (``fit_dt=False``: set for alpha 1, beta 2); one with
+    alpha 6, beta 20 runs above its own viscous limit (1.5x) and says so.  The ratio is the one a Simulation with
     check_dt measures for that member (max over frames, here also the initial state)."""
     import dataclasses
 
@@ -349,7 +398,8 @@ def test_members_report_dt_against_their_own_time_step_limit():
     tiny = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "block.3.dx=0.05",
             "time.output_every=0.01"]
     sc = load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"), tiny, t_end=0.02)
-    r = sweep.run_sweep(sc, {"alpha": np.array([1.0, 6.0]), "beta": np.array([2.0, 20.0])})
+    r = sweep.run_sweep(sc, {"alpha": np.array([1.0, 6.0]), "beta": np.array([2.0, 20.0])},
+                        fit_dt=False)
     assert r.dt_ratio[0] <= 1.0 < r.dt_ratio[1]
     assert "time-step limit" in sweep.member_flags(r, 1) and sweep.member_flags(r, 0) == "ok"
     # and what would hold them all: dt over the worst ratio (the tube's dt is cfl 0.5 x
@@ -365,7 +415,7 @@ def test_members_report_dt_against_their_own_time_step_limit():
     held = sweep.run_sweep(load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"),
                                 tiny + [fix], t_end=0.02),
                            {"alpha": np.array([1.0, 6.0]), "beta": np.array([2.0, 20.0])},
-                           keep_frames=False)
+                           keep_frames=False, fit_dt=False)
     assert np.all(held.dt_ratio <= 1.0 + sweep.DT_TOLERANCE), held.dt_ratio
     p = dataclasses.replace(sc.params, alpha=jnp.asarray(6.0), beta=jnp.asarray(20.0))
     sim = Simulation(sc.cfg, sc.state, p, t_frame=sc.t_frame, n_frames=sc.n_frames,
@@ -553,7 +603,7 @@ def test_each_member_is_dated_where_a_single_run_stops():
 
 
 def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
-    """c0 = 100 runs at the dt of c0 = 10 (7x its limit), crowds and goes NaN; NaN
+    """c0 = 100 runs at the dt of c0 = 10 (--scene-dt; 7x its limit), crowds and goes NaN; NaN
     positions overflow any cell list. The sweep re-ran the frame 8 times for it (72 s for
     30 steps, six times at an unchanged capacity, for the NaN member's cell list) and
     exited 0. Now its list grows while it crowds, up to the ceiling (as a single run's
@@ -563,7 +613,7 @@ def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
     out = tmp_path / "s.h5"
     rc, table, err = jaxsph_main(capsys, "sweep", case, "--t-end", "0.03", "--set",
                                  "block.0.dx=0.04", "--set", "time.output_every=0.03",
-                                 "--param", "c0=10,100", "--out", str(out))
+                                 "--param", "c0=10,100", "--out", str(out), "--scene-dt")
     assert rc == 1 and "cell lists' room (capacity" not in err, err
     assert "1 of 2 member(s) flagged (1)" in err
     with h5py.File(out) as f:
