@@ -250,9 +250,13 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
             failed = dict(iteration=k, loss=loss, grad_norm=gnorm, flags=int(flags),
                           **theta)
             at = ", ".join(f"{n} = {v:.6g}" for n, v in theta.items())
-            from jaxsph.simulate import H_RANGE
+            from jaxsph.simulate import DT_LIMIT, H_RANGE
             where = (" (a run of the case with these values stops with the step, time "
-                     "and particles)" if int(flags) & ~H_RANGE else "")
+                     "and particles)" if int(flags) & ~(H_RANGE | DT_LIMIT) else "")
+            if int(flags) & DT_LIMIT:  # a run of its own would pick its own dt
+                where += ("; every iterate runs the scene's dt, set for its own constants: "
+                          "lower time.cfl (or time.dt), or bound the parameter that "
+                          "tightens the limit")
             log(f"calibrate: {'; '.join(bad)} at iteration {k} ({at}); keeping the best "
                 f"iterate before it{where}")
             break

@@ -17,8 +17,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxsph import neighbours, simulate
-from jaxsph.simulate import plan_steps
+from jaxsph import neighbours, simulate, timestep
+from jaxsph.simulate import DT_LIMIT, plan_steps
+
+#: dt / limit above 1 + this sets DT_LIMIT (float32 round-off of an automatic dt at cfl 1)
+DT_TOLERANCE = 1e-6
 
 __all__ = ["Trajectory", "Model", "make_model", "frames_for", "final_state", "count_rebuilds"]
 
@@ -63,7 +66,14 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
 
     The returned ``run`` uses ``params.dt`` as given; :func:`frames_for` picks a dt
     that lands on t_end and ``run`` is built around it (``model.scene.params`` is the
-    scene's Params with that dt)."""
+    scene's Params with that dt).
+
+    Its flags (uint16) are the guard flags of the run plus :data:`DT_LIMIT` where dt is
+    above a time-step limit (:func:`jaxsph.timestep.member_limits`) of the flow at the
+    start or at a frame's end, the times ``jaxsph run`` re-checks it and stops there,
+    unless the scene sets ``time.allow_dt_above_limit``: a fit's iterate with more
+    viscosity or sound speed than the scene's dt was set for is flagged, not run on
+    as if it were within its limits."""
     t_end = sc.t_end if t_end is None else float(t_end)
     n_frames = sc.n_frames if n_frames is None else int(n_frames)
     n_frames, spf, k, dt = frames_for(sc, t_end, n_frames)
@@ -73,6 +83,19 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
     init, _, _ = simulate.make_step(cfg)
     chunk = simulate.make_chunk(cfg, search, spf // k, checkpoint=checkpoint)
 
+    check_dt = not sc.allow_dt_above_limit
+
+    def over_limit(carry, params):
+        """DT_LIMIT where dt / (the flow's smallest limit) > 1 + DT_TOLERANCE, else 0."""
+        if not check_dt:
+            return jnp.zeros((), jnp.uint16)
+        one = lambda a: a[None]  # noqa: E731  (one member)
+        lim = timestep.member_limits(*jax.tree_util.tree_map(
+            one, (carry.state,)), params, *jax.tree_util.tree_map(
+            one, (carry.rates, carry.aux)), cfg, jnp)[0]
+        ratio = lax.stop_gradient(params.dt / lim)
+        return jnp.where(ratio > 1 + DT_TOLERANCE, DT_LIMIT, 0).astype(jnp.uint16)
+
     def run(state, params):
         nb0 = search.update(state.x, nbrs)
         carry = init(state, params, nb0.idx)
@@ -80,10 +103,11 @@ def make_model(sc, *, t_end: float | None = None, n_frames: int | None = None,
         def frame(c, i):
             carry, nb, flags = c
             carry, nb, f, _ = chunk(carry, nb, params, i * spf)
-            return (carry, nb, flags | f), carry.state
+            return (carry, nb, flags | f.astype(jnp.uint16) | over_limit(carry, params)), \
+                carry.state
 
         (carry, _, flags), states = lax.scan(
-            frame, (carry, nb0, jnp.zeros((), jnp.uint8)), jnp.arange(n_frames))
+            frame, (carry, nb0, over_limit(carry, params)), jnp.arange(n_frames))
         times = (jnp.arange(1, n_frames + 1) * spf) * params.dt
         return Trajectory(states, times), flags
 

@@ -608,8 +608,12 @@ def _observable(kind, fields, cfg, where, otab, model, file):
 def _guard_advice(flags: int) -> str:
     """What to change where a fit's run trips a guard that ``jaxsph run`` would have
     handled: the run is traced once, with its neighbour blocks and list capacity fixed."""
-    from jaxsph.simulate import OVERFLOW, SKIN
+    from jaxsph.simulate import DT_LIMIT, OVERFLOW, SKIN
     tips = []
+    if flags & DT_LIMIT:
+        tips.append("the run's dt is the scene's, set for its own constants: lower "
+                    "time.cfl (or time.dt) in [case] set, or narrow the bounds of what "
+                    "tightens the limit (viscosity, sound speed, velocities, a smaller h)")
     if flags & SKIN:
         tips.append("a fit's run keeps its neighbour blocks (jaxsph run would shorten "
                     "them): set a smaller sph.rebuild_every or a larger sph.skin in "

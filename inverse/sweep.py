@@ -621,7 +621,9 @@ def member_flags(r: SweepResult, i: int) -> str:
     if r.wall_crossing[i]:
         parts.append("wall crossing")
     if r.dt_ratio is not None and r.dt_ratio[i] > 1 + DT_TOLERANCE:
-        parts.append(f"dt {r.dt_ratio[i]:.2f}x its time-step limit")
+        q = float(r.dt_ratio[i])  # 1.0003x, not 1.00x, just above the limit
+        parts.append(f"dt {q:.2f}x its time-step limit" if q >= 1.005 else
+                     f"dt {q:.4f}x its time-step limit")
     return ", ".join(parts) or "ok"
 
 

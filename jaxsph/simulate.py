@@ -11,7 +11,8 @@
 :func:`make_rollout` is the same loop as one pure function of (state, params) for
 ``jax.grad`` / ``jax.vmap``, with the block wrapped in ``jax.checkpoint`` on request.
 
-Guard flags (a uint8 bit set carried through the scan; :data:`FLAGS`):
+Guard flags (a uint8 bit set carried through the scan; :data:`FLAGS`; DT_LIMIT, 256,
+only in a differentiable model's uint16 flags):
 neighbour overflow, non-finite values, skin exceeded within a block (a pair may have
 been missed), smoothing length beyond the cut-off's h_max, a fluid particle inside a
 wall (a crossing: the run stops; it is never clipped), a fluid density outside
@@ -57,6 +58,11 @@ FLAGS = {OVERFLOW: "neighbour-list overflow",
          NEGATIVE_U: "negative internal energy",
          LEFT_DOMAIN: "fluid particle left the domain (by more than one neighbour cut-off, "
                       "where the cell list no longer sees its neighbours)"}
+#: dt above a time-step limit of the flow (Monaghan / Morris criteria, at the start or a
+#: frame's end): a run stops on it (``check_dt``); a differentiable model
+#: (:func:`inverse.model.make_model`) sets this bit of its wider flags instead
+DT_LIMIT = 256
+FLAGS[DT_LIMIT] = "dt above a time-step limit of the flow"
 
 
 #: reverse-mode memory schemes of :func:`make_chunk` / :func:`make_rollout`

@@ -1,5 +1,6 @@
 """Calibration: the twin experiment, the loop's stop rules and compile-once, transforms,
 losses, and calibration-file errors (one line, exit 2)."""
+import dataclasses
 import json
 import math
 import os
@@ -575,6 +576,44 @@ def test_a_fit_stopped_by_guard_flags_names_the_iterate_that_tripped_them(tmp_pa
         assert f.attrs["failed_a"] == pytest.approx(a) and f.attrs["failed_flags"] == 2
 
 
+def test_an_iterate_above_its_time_step_limit_is_flagged(tmp_path, capsys):
+    """Every iterate runs the scene's dt (set for alpha 1, beta 2). With alpha 6, beta 20
+    the tube's flow tightens the viscous limit below it (1.5x, the sweep test's member):
+    the run sets DT_LIMIT, where ``jaxsph run`` at that dt stops on its re-check; it ran
+    on unflagged. With time.allow_dt_above_limit it is not flagged; a twin there is
+    refused with what to change."""
+    from jaxsph.scene import load as load_scene
+    from jaxsph.simulate import DT_LIMIT, Simulation, SimulationError
+    sets = TINY_SOD
+    pb = problem.load(TWIN, {"case.set": sets, "case.t_end": 0.02, "case.checkpoint": "none"})
+    predict = jax.jit(pb.predict)
+    assert int(predict({"alpha": 1.0, "beta": 2.0})[1]) == 0
+    assert int(predict({"alpha": 6.0, "beta": 20.0})[1]) == DT_LIMIT
+    sc = pb.model.scene
+    p = dataclasses.replace(sc.params, alpha=jnp.asarray(6.0, sc.params.alpha.dtype),
+                            beta=jnp.asarray(20.0, sc.params.alpha.dtype))
+    sim = Simulation(sc.cfg, sc.state, p, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                     steps_per_frame=sc.steps_per_frame, check_dt=True, log=lambda m: None)
+    with pytest.raises(SimulationError, match="time-step limit"):
+        sim.run()
+    allowed = problem.load(TWIN, {"case.set": sets + ["time.allow_dt_above_limit=true"],
+                                  "case.t_end": 0.02, "case.checkpoint": "none"})
+    assert int(jax.jit(allowed.predict)({"alpha": 6.0, "beta": 20.0})[1]) == 0
+    assert load_scene(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"), sets).dt == \
+        pytest.approx(float(sc.dt), rel=1e-12)  # the model's dt is the scene's
+    text = open(TWIN).read().replace('file = "sod_shock_tube_1d.toml"',
+                                     f'file = "{ROOT}/cases/sod_shock_tube_1d.toml"')
+    assert "twin = { alpha = 0.6, beta = 1.4 }" in text
+    f = tmp_path / "c.toml"
+    f.write_text(text.replace("twin = { alpha = 0.6, beta = 1.4 }",
+                              "twin = { alpha = 6.0, beta = 20.0 }")
+                 .replace("upper = 4.0", "upper = 8.0").replace("upper = 6.0", "upper = 30.0"))
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f), "--set", sets[0], "--set", sets[1],
+                             "--set", sets[2], "--set", sets[3], "--t-end", "0.02")
+    assert rc == 2 and "guard flags 256 (dt above a time-step limit of the flow)" in err, err
+    assert "lower time.cfl (or time.dt) in [case] set" in err, err
+
+
 def test_a_riemann_x0_outside_the_fluid_is_refused(tmp_path, capsys):
     """x0 = 5 beyond the tube (-0.5 to 0.5) made the 'exact' reference one state
     everywhere, and the fit ran against it."""
@@ -599,8 +638,10 @@ def test_a_twin_that_outruns_the_skin_is_refused_with_what_to_change(tmp_path, c
     f.write_text(text.replace("twin = { A = 0.1 }", "twin = { A = 3.0 }")
                  .replace("lower = -0.5, upper = 0.5", "lower = -5.0, upper = 5.0"))
     rc, _, err = jaxsph_main(capsys, "calibrate", str(f))
-    assert rc == 2 and "reference.twin: the twin run tripped guard flags 4 (particle moved " \
-                       "more than half the skin within a block)" in err, err
+    # and 3x the velocities put dt above the flow's limit (DT_LIMIT, 256)
+    assert rc == 2 and "reference.twin: the twin run tripped guard flags 260 (particle moved " \
+                       "more than half the skin within a block, dt above a time-step limit " \
+                       "of the flow)" in err, err
     assert "set a smaller sph.rebuild_every or a larger sph.skin in [case] set" in err
 
 
