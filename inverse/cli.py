@@ -187,11 +187,13 @@ def _sweep(args) -> int:
         values = sweep.grid([sweep.parse_param(p) for p in args.param])
         sweep.check_values(values)
         sc = load(args.scene, args.set, t_end=args.t_end)
-        sweep.check_values(values, sc.cfg.eos)  # the EOS's own ranges (gamma-law gamma)
+        # the EOS's own ranges (gamma-law gamma) and what the run's dtype holds
+        sweep.check_values(values, sc.cfg.eos, sc.cfg.dtype)
         sweep.check_observable(args.observable, sc.cfg)
     except (SceneError, sweep.SweepError) as e:
         return _err(str(e))
-    out = args.out or os.path.splitext(os.path.basename(sc.path))[0] + "_sweep.h5"
+    out = (args.out if args.out is not None else
+           os.path.splitext(os.path.basename(sc.path))[0] + "_sweep.h5")
     why = output_problem(out, args.overwrite)  # before the sweep runs, not after it
     if why:
         return _err(why)
@@ -208,7 +210,8 @@ def _sweep(args) -> int:
                                 started=lambda spf: log(header(spf)))
         except sweep.SweepError as e:
             return _err(str(e))
-        sweep.write_hdf5(out, r, config_toml=sc.toml(), overwrite=args.overwrite)
+        sweep.write_hdf5(out, r, config_toml=sweep.scene_as_run(sc, r).toml(),
+                         overwrite=args.overwrite)
     print(sweep.summary_table(r))
     advice = sweep.dt_advice(r, sc)
     if advice:

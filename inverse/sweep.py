@@ -156,8 +156,9 @@ class SweepResult:
     #: (M,) the step at which each member was first flagged (-1: never), as the step
     #: count of a run (time = step x dt)
     first_bad: np.ndarray = None
-    dt: float = 0.0
+    dt: float = 0.0  # the members' dt (the scene's, or lowered by fit_dt)
     cfg: object = None  # the configuration at the end (flags are described against it)
+    steps_per_frame: int = 0
     #: the limit an automatic dt is cfl times in a run of this sweep: the scene's own
     #: smallest limit, or the strictest member's at the start where smaller (fit_dt)
     dt_basis: float = math.inf
@@ -377,14 +378,21 @@ def _relist(search, x, cap: int, most: int | None = None):
 MAX_REALLOCATIONS = 8
 
 
-def check_values(values: dict, eos_name: str | None = None) -> None:
+def check_values(values: dict, eos_name: str | None = None, dtype: str | None = None) -> None:
     """SweepError if a member's value is outside where its parameter is physical (the
     rules a scene file's keys follow, :data:`jaxsph.state.PARAM_DOMAINS`, narrowed by
-    the EOS ``eos_name``: gamma > 1 for 'gamma_law')."""
+    the EOS ``eos_name``: gamma > 1 for 'gamma_law'), or beyond the run's ``dtype``
+    (1e39 is inf in float32)."""
     for name, v in values.items():
         why = eos.domain_error(eos_name, name, v) if eos_name else domain_error(name, v)
         if why:
             raise SweepError(f"--param {why}, which no scene file would accept")
+        if dtype is not None:
+            big = float(np.finfo(dtype).max)
+            over = np.abs(np.asarray(v, float)) > big
+            if np.any(over):
+                raise SweepError(f"--param {name}: {float(np.asarray(v)[over][0]):g} is beyond "
+                                 f"{dtype} (largest {big:.4g}); set scene.dtype = 'float64'")
 
 
 def check_observable(observable: str, cfg) -> None:
@@ -425,7 +433,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         raise SweepError(f"--member-batch must be >= 0 (0: automatic), not {member_batch}")
     cfg, st0, prm0 = sc.cfg, sc.state, sc.params
     m = len(next(iter(values.values())))
-    check_values(values, cfg.eos)
+    check_values(values, cfg.eos, cfg.dtype)
     devices = list(devices if devices is not None else jax.devices())
     nd = len(devices)
     mult = 1.25  # the cell lists' room per cell, as a Simulation starts with
@@ -594,6 +602,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     return SweepResult(values={k: np.asarray(v) for k, v in values.items()}, times=times,
                        frames=stacked, flags=flags[:m], wall_crossing=wall[:m],
                        first_bad=first_bad[:m], dt=dt, cfg=cfg, dt_basis=basis,
+                       steps_per_frame=spf,
                        summary=summary[:m], observable=observable,
                        capacity=int(nbb.idx.shape[-1]), devices=nd, run_s=run_s,
                        compile_s=compile_s, member_batch=batch, reallocations=reallocations,
@@ -663,6 +672,17 @@ def dt_advice(r: SweepResult, sc) -> str | None:
             f"would keep every member within it")
 
 
+def scene_as_run(sc, r: SweepResult):
+    """The scene ``sc`` with the dt, steps per frame and blocks the sweep ``r`` ran (its
+    ``toml()`` is the HDF5 file's ``config``: a member's run from it is the sweep's)."""
+    import dataclasses
+    if not r.steps_per_frame:
+        return sc
+    return dataclasses.replace(sc, dt=r.dt, steps_per_frame=r.steps_per_frame,
+                               cfg=sc.cfg.replace(rebuild_every=r.rebuild_every or
+                                                  sc.cfg.rebuild_every))
+
+
 def summary_table(r: SweepResult) -> str:
     names = list(r.values)
     head = "  ".join(f"{n:>10}" for n in ["member"] + names + [r.observable]) + "  flags"
@@ -683,7 +703,8 @@ def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool =
     by the members as in ``jaxsph run``'s file, or (M, N) where the swept constants set
     it (hydrostatic blocks and c0, rho0 or gamma).
     Attributes: the final neighbour capacity,
-    how often it grew (reallocations) and the final rebuild_every."""
+    how often it grew (reallocations), the final rebuild_every, the members' dt and
+    steps_per_frame (``config``: :func:`scene_as_run`'s)."""
     import h5py
     with h5py.File(path, "w" if overwrite else "w-") as f:
         f.attrs["config"] = config_toml
@@ -693,6 +714,8 @@ def write_hdf5(path, r: SweepResult, *, config_toml: str = "", overwrite: bool =
         f.attrs["member_batch"] = r.member_batch
         f.attrs["reallocations"] = r.reallocations
         f.attrs["rebuild_every"] = r.rebuild_every
+        f.attrs["dt"] = r.dt
+        f.attrs["steps_per_frame"] = r.steps_per_frame
         f["time"] = r.times
         for k, v in r.values.items():
             f[f"params/{k}"] = v

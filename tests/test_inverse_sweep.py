@@ -428,6 +428,27 @@ def test_members_report_dt_against_their_own_time_step_limit():
     assert r.dt_ratio[1] == pytest.approx(max(first, sim.stats.max_dt_ratio), rel=1e-9)
 
 
+def test_the_files_config_is_the_run_the_members_made(tmp_path, capsys):
+    """A c0 = 10, 30 sweep lowers dt (3x); the file's config held the scene's dt and
+    steps, so a member run from it was another run. Now its dt, steps and attributes are
+    the sweep's, and the c0 = 30 member run from it ends with the sweep's velocities."""
+    from jaxsph.scene import loads
+    out = tmp_path / "s.h5"
+    rc, _, err = jaxsph_main(capsys, "sweep", TG, "--param", "c0=10,30", "--t-end", "0.02",
+                             "--out", str(out), *sum([["--set", s] for s in SMALL], []))
+    assert rc == 0 and "sweep: dt lowered from" in err, err
+    scene_dt = load(TG, SMALL, t_end=0.02).dt
+    with h5py.File(out) as f:
+        config, v = f.attrs["config"], f["velocity"][1, -1]
+        dt, spf = float(f.attrs["dt"]), int(f.attrs["steps_per_frame"])
+    assert dt < 0.5 * scene_dt and spf == round(0.01 / dt)
+    sc = loads(config, overrides=["eos.c0=30.0"])
+    assert sc.dt == pytest.approx(dt, rel=1e-12) and sc.steps_per_frame == spf
+    s = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                   steps_per_frame=sc.steps_per_frame, log=lambda m: None).run()
+    np.testing.assert_allclose(np.asarray(s.v), v, rtol=1e-9, atol=1e-12)
+
+
 def test_wall_crossing_flag():
     import dataclasses
     import jax.numpy as jnp
