@@ -108,8 +108,8 @@ def optimizer(name: str, learning_rate: float):
     the fit never moves, below it climbs the loss)."""
     if name not in OPTIMIZERS:
         raise KeyError(f"unknown optimizer {name!r}; known: {', '.join(OPTIMIZERS)}")
-    if not learning_rate > 0:
-        raise ValueError(f"learning_rate must be positive, got {learning_rate!r}")
+    if not (learning_rate > 0 and math.isfinite(learning_rate)):
+        raise ValueError(f"learning_rate must be positive and finite, got {learning_rate!r}")
     return OPTIMIZERS[name](learning_rate)
 
 
@@ -197,6 +197,9 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     z = {n: tr[n].inverse(jnp.asarray(theta0[n], dtype)) for n in names}
     for n in names:  # a start next to a bound: d theta/dz ~ 0 (float32: z = +-inf)
         slope = float(jax.grad(lambda v: tr[n].forward(v))(z[n]))
+        if math.isnan(float(z[n])) or not math.isfinite(float(theta0[n])):
+            raise StartError(f"{n}: the initial value {theta0[n]!r} is outside its bounds "
+                             f"(the transform has no inverse there)")
         if not (math.isfinite(float(z[n])) and slope > 1e-6 * max(1.0, abs(theta0[n]))):
             raise StartError(f"{n}: the initial value {theta0[n]!r} is too close to its bound "
                              f"for {jnp.dtype(dtype).name} (d {n}/dz = {slope:.3g}: the fit "
@@ -432,10 +435,13 @@ def report(fit: Fit, *, reference: dict | None = None, bounds: dict | None = Non
         row = f"{n:<12} {v:>12.6g}"
         if reference and n in reference:
             r = reference[n]
-            row += f" {r:>12.6g} {abs(v - r) / abs(r) if r else abs(v):>8.2%}"
+            # relative error; against a truth of 0, the absolute error
+            row += (f" {r:>12.6g} {abs(v - r) / abs(r):>8.2%}" if r else
+                    f" {r:>12.6g} {abs(v):>8.2g} (absolute)")
         if bounds and n in bounds:
             lo, hi = bounds[n]
-            near = [b for b in (lo, hi) if b is not None and abs(v - b) <= 1e-3 * max(1, abs(b))]
+            near = [b for b in (lo, hi) if b is not None and math.isfinite(b)
+                    and abs(v - b) <= 1e-3 * max(1, abs(b))]
             if near:
                 row += "  (at its bound)"
         lines.append(row)

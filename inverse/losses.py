@@ -28,8 +28,8 @@ def _residuals(pred, ref, scale):
 
 
 def _positive(name, v):
-    if not v > 0:
-        raise ValueError(f"{name} must be positive, got {v!r}")
+    if not (v > 0 and v < float("inf")):  # an infinite scale makes every loss 0
+        raise ValueError(f"{name} must be positive and finite, got {v!r}")
 
 
 def l2(scale: float = 1.0) -> Callable:

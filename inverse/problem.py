@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -100,10 +101,23 @@ def read_csv(path, columns=None, file=None, key="reference.csv"):
     except FileNotFoundError:
         raise CalibrationError(f"no such reference file {str(path)!r}", file=file,
                                key=key) from None
+    except IsADirectoryError:
+        raise CalibrationError(f"{str(path)!r} is a directory, not a CSV file", file=file,
+                               key=key) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"cannot read {str(path)!r} as text ({e})", file=file,
+                               key=key) from None
     if len(lines) < 2:
         raise CalibrationError(f"{path}: no data rows (a header line, then one row per "
                                f"reference point)", file=file, key=key)
     header = [h.strip() for h in lines[0].split(",")]
+    if len(header) < 2:
+        raise CalibrationError(f"{path}: one column ({header[0]!r}); a reference CSV has a "
+                               f"coordinate column and a value column", file=file, key=key)
+    twice = [h for h in header if header.count(h) > 1]
+    if twice:
+        raise CalibrationError(f"{path}: column {twice[0]!r} is named twice in the header",
+                               file=file, key=key)
     try:
         data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
     except ValueError as e:
@@ -139,6 +153,10 @@ def load(path, overrides: dict | None = None, sets=()) -> Problem:
         text = p.read_text()
     except FileNotFoundError:
         raise CalibrationError("no such calibration file", file=str(path)) from None
+    except IsADirectoryError:
+        raise CalibrationError("is a directory, not a calibration file", file=str(path)) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CalibrationError(f"cannot read it ({e})", file=str(path)) from None
     return loads(text, file=str(path), base=p.parent, overrides=overrides, sets=sets)
 
 
@@ -158,10 +176,12 @@ def _number(v, file, key) -> float:
     number belongs)."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise CalibrationError(f"expected a number, got {v!r}", file=file, key=key)
+    if not math.isfinite(v):
+        raise CalibrationError(f"must be finite, got {v}", file=file, key=key)
     return float(v)
 
 
-def _get(tbl, key, kind, default=..., *, file, section, positive=False):
+def _get(tbl, key, kind, default=..., *, file, section, positive=False, nonneg=False):
     if key not in tbl:
         if default is ...:
             raise CalibrationError("missing", file=file, key=f"{section}.{key}")
@@ -169,11 +189,18 @@ def _get(tbl, key, kind, default=..., *, file, section, positive=False):
     v = tbl[key]
     if kind is float and isinstance(v, int) and not isinstance(v, bool):
         v = float(v)
-    if not isinstance(v, kind):
+    if not isinstance(v, kind) or (isinstance(v, bool) and kind is not bool):
         raise CalibrationError(f"expected {getattr(kind, '__name__', kind)}, got {v!r}",
                                file=file, key=f"{section}.{key}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise CalibrationError(f"must be finite, got {v}", file=file, key=f"{section}.{key}")
     if positive and not v > 0:
         raise CalibrationError(f"must be positive, got {v}", file=file, key=f"{section}.{key}")
+    if nonneg and not v >= 0:
+        raise CalibrationError(f"must be >= 0, got {v}", file=file, key=f"{section}.{key}")
+    if kind is list and key == "set" and not all(isinstance(x, str) for x in v):
+        raise CalibrationError(f"give scene overrides as strings 'SECTION.KEY=VALUE', got "
+                               f"{v!r}", file=file, key=f"{section}.{key}")
     return v
 
 
@@ -203,6 +230,8 @@ def _grid(spec, dim, file, key):
     if g is None or g.ndim != 2 or g.shape[1] != dim or g.shape[0] == 0:
         raise CalibrationError(f"give {{lo, hi, n}} (1D) or a non-empty list of points "
                                f"[{axes}], got {spec!r}", file=file, key=key)
+    if not np.all(np.isfinite(g)):
+        raise CalibrationError(f"points must be finite, got {spec!r}", file=file, key=key)
     return g
 
 
@@ -215,6 +244,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     for k in raw:
         if k not in SECTIONS:
             raise CalibrationError(f"unknown section{suggest(k, SECTIONS)}", file=file, key=k)
+        if not isinstance(raw[k], dict):
+            raise CalibrationError(f"must be a table [{k}], got {raw[k]!r}", file=file, key=k)
     for k, v in (overrides or {}).items():  # e.g. {"optimizer.iterations": 5}
         sec, key = k.split(".", 1)
         raw.setdefault(sec, {})[key] = v
@@ -253,6 +284,9 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
 
     # ---- parameters
     ptab = raw.get("parameters")
+    if ptab is not None and not isinstance(ptab, dict):
+        raise CalibrationError(f"must be a table of parameters, got {ptab!r}", file=file,
+                               key="parameters")
     if not ptab:
         raise CalibrationError("no parameters to fit", file=file, key="parameters")
     theta0, bounds, tr, perturb, given_lower = {}, {}, {}, {}, {}
@@ -263,6 +297,9 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if not isinstance(spec, dict):
             spec = {"initial": spec}
         _check_keys(spec, PARAMETER_KEYS, file, key)
+        if name in PARAM_NAMES and "perturb" in spec:  # build() would set the constant too
+            raise CalibrationError(f"{name!r} is a model constant; name the perturbation's "
+                                   f"amplitude otherwise (A, eps, ...)", file=file, key=key)
         if name not in PARAM_NAMES and "perturb" not in spec:
             raise CalibrationError(f"unknown parameter{suggest(name, PARAM_NAMES)} (or give "
                                    f"perturb = {{field, shape}} for an initial-state "
@@ -271,8 +308,16 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         lo, hi = spec.get("lower"), spec.get("upper")
         given_lower[name] = lo
         for b, bn in ((lo, "lower"), (hi, "upper"), (init, "initial")):
-            if b is not None and not isinstance(b, (int, float)):
+            if b is not None and (isinstance(b, bool) or not isinstance(b, (int, float))):
                 raise CalibrationError(f"{bn} must be a number, got {b!r}", file=file, key=key)
+            if b is not None and math.isnan(b):
+                raise CalibrationError(f"{bn} must be a number, got nan", file=file, key=key)
+        if not math.isfinite(init):
+            raise CalibrationError(f"initial must be finite, got {init}", file=file, key=key)
+        # an infinite bound is no bound (the transform and the report take None)
+        lo = None if lo is not None and lo == -math.inf else lo
+        hi = None if hi is not None and hi == math.inf else hi
+        given_lower[name] = lo
         if lo is not None and hi is not None and not hi > lo:
             raise CalibrationError(f"bounds: lower {lo} must be below upper {hi}",
                                    file=file, key=key)
@@ -344,7 +389,10 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                                    f"{' and '.join(users)} do)", file=file,
                                    key=f"observable.{k}")
     fields = otab.get("field", "rho")
-    fields = [fields] if isinstance(fields, str) else list(fields)
+    fields = [fields] if isinstance(fields, str) else fields
+    if not (isinstance(fields, list) and all(isinstance(f, str) for f in fields)):
+        raise CalibrationError(f"give a field name or a list of them, got {fields!r}",
+                               file=file, key="observable.field")
     if not fields:
         raise CalibrationError("give at least one field", file=file, key="observable.field")
     for f in fields:
@@ -384,10 +432,13 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         scale = rtab.get("scale", [1.0, 1.0])
         if not (isinstance(scale, list) and len(scale) == 2 and all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) and v != 0
-                for v in scale)):
+                and math.isfinite(v) for v in scale)):
             raise CalibrationError(f"give two non-zero numbers [coordinate, value] to "
                                    f"multiply the columns by, got {scale!r}", file=file,
                                    key="reference.scale")
+        if not isinstance(rtab["csv"], str):
+            raise CalibrationError(f"give the CSV file's path as a string, got "
+                                   f"{rtab['csv']!r}", file=file, key="reference.csv")
         a, b = read_csv(base / rtab["csv"], cols, file=file)
         coords_ref, values_ref = a * float(scale[0]), b * float(scale[1])
     where = otab.get("points", otab.get("times"))
@@ -427,6 +478,10 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if not truth:  # the reference would be the fit's own start: loss 0 at once
             raise CalibrationError("give the twin's parameter values {name = value}",
                                    file=file, key="reference.twin")
+        if all(k in theta0 and truth[k] == theta0[k] for k in truth):
+            raise CalibrationError(f"the twin's values {truth} are the fit's start: the loss "
+                                   f"is 0 there and the fit would stop at once", file=file,
+                                   key="reference.twin")
         for k in truth:
             if k not in theta0 and k not in PARAM_NAMES:
                 raise CalibrationError(f"unknown parameter{suggest(k, PARAM_NAMES)}",
@@ -448,6 +503,11 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                                    f"that failed run's output{_guard_advice(int(flags))}",
                                    file=file, key="reference.twin")
         values_ref = np.asarray(ref)
+        if not np.all(np.isfinite(values_ref)):  # an observable's option made it NaN
+            bad = int(np.sum(~np.isfinite(values_ref)))
+            raise CalibrationError(f"the twin run's {kind} is not finite ({bad} of "
+                                   f"{values_ref.size} values): check the [observable] "
+                                   f"options", file=file, key="reference.twin")
     elif src == "riemann":
         rs = rtab["riemann"]
         key = "reference.riemann"
@@ -517,8 +577,10 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
     if opt not in OPTIMIZERS:
         raise CalibrationError(f"unknown optimizer {opt!r}{suggest(opt, OPTIMIZERS)}",
                                file=file, key="optimizer.name")
-    stop = dict(rtol=g("optimizer", "rtol", float, 0.0), patience=g("optimizer", "patience", int, 5),
-                target=g("optimizer", "target", float, 0.0), gtol=g("optimizer", "gtol", float, 0.0))
+    stop = dict(rtol=g("optimizer", "rtol", float, 0.0, nonneg=True),
+                patience=g("optimizer", "patience", int, 5, nonneg=True),
+                target=g("optimizer", "target", float, 0.0, nonneg=True),
+                gtol=g("optimizer", "gtol", float, 0.0, nonneg=True))
     return Problem(path=file, model=model, names=tuple(theta0), theta0=theta0, bounds=bounds,
                    gradient=gradient,
                    transforms=tr, loss_fn=loss_fn, predict=predict, reference=np.asarray(ref),
@@ -558,16 +620,18 @@ def _perturbation(spec, coords, fluid, cfg, st0, file, key):
                                f"case, got {fld!r}", file=file, key=key)
     shape = spec.get("shape")
     comps = shape if isinstance(shape, list) else [shape]
+    target = getattr(st0, fld)
+    need = 1 if target.ndim == 1 else cfg.dim
+    if shape is None or len(comps) != need:
+        raise CalibrationError(f"perturb.shape needs {need} component(s) for {fld!r} (an "
+                               f"expression in {', '.join('xyz'[:cfg.dim])} each), got "
+                               f"{shape!r}", file=file, key=key)
     try:
         arr = np.stack([expr.evaluate(str(c), coords) for c in comps], -1)
     except expr.ExpressionError as e:
         raise CalibrationError(f"perturb.shape: {e}", file=file, key=key) from None
-    target = getattr(st0, fld)
     if target.ndim == 1:
         arr = arr[:, 0]
-    elif arr.shape[1] != cfg.dim:
-        raise CalibrationError(f"perturb.shape needs {cfg.dim} components for {fld!r}",
-                               file=file, key=key)
     arr = arr * (fluid[:, None] if arr.ndim == 2 else fluid)
     return fld, jnp.asarray(arr, target.dtype)
 
@@ -602,6 +666,15 @@ def _observable(kind, fields, cfg, where, otab, model, file):
         return lambda traj, prm: jnp.concatenate([o(traj, prm) for o in obs])
     kw = {k: _number(otab[k], file, f"observable.{k}")
           for k in ("floor", "band", "softness", "tau", "penalty", "origin") if k in otab}
+    for k in ("band", "softness", "tau", "penalty"):  # lengths (m): a zero tau divides
+        if k in kw and not kw[k] > 0:
+            raise CalibrationError(f"must be a positive length, got {kw[k]:g}", file=file,
+                                   key=f"observable.{k}")
+    for k, ax in (("floor", cfg.dim - 1), ("origin", 0)):
+        if k in kw and not cfg.lo[ax] <= kw[k] <= cfg.hi[ax]:
+            raise CalibrationError(f"{kw[k]:g} is outside the domain along axis {ax} "
+                                   f"({cfg.lo[ax]:g} to {cfg.hi[ax]:g})", file=file,
+                                   key=f"observable.{k}")
     return observables.front(cfg, where, state=model.scene.state, **kw)
 
 

@@ -289,11 +289,11 @@ def test_losses():
             bad()
 
 
-@pytest.mark.parametrize("lr", [0.0, -0.1])
+@pytest.mark.parametrize("lr", [0.0, -0.1, math.inf])
 def test_an_optimizer_that_cannot_descend_is_refused(lr):
     """At learning rate 0 a fit never moves; below 0 it climbs (the CLI refused both, the
-    API took them)."""
-    with pytest.raises(ValueError, match=f"learning_rate must be positive, got {lr}"):
+    API took them); at inf its first step is NaN."""
+    with pytest.raises(ValueError, match=f"learning_rate must be positive and finite, got {lr}"):
         calibrate.optimizer("adam", lr)
     with pytest.raises(KeyError, match="unknown optimizer 'adma'"):
         calibrate.optimizer("adma", 0.1)
@@ -429,6 +429,74 @@ def test_bad_calibration_file_one_line_exit_2(tmp_path, capsys, body, message):
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("jaxsph: error: "), err
     assert message in lines[0]
+
+
+#: values that ran, or gave a traceback (user testing, 12-24)
+NONSENSE = [
+    ('[parameters]\nalpha = { initial = 0.0, perturb = { field = "v", shape = ["0"] } }',
+     "parameters.alpha: 'alpha' is a model constant"),  # it also set the AV alpha (to 0)
+    (TWIN_A + '[observable]\npoints = { lo = nan, hi = 0.2, n = 5 }',
+     "observable.points.lo: must be finite, got nan"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ncsv = "nope.csv"\n'
+     'scale = [nan, 1.0]', "reference.scale: give two non-zero numbers"),
+    (TWIN_A + '[observable]\nfield = 5\npoints = { lo = -0.4, hi = 0.4, n = 5 }',
+     "observable.field: give a field name or a list of them, got 5"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ncsv = 5',
+     "reference.csv: give the CSV file's path as a string, got 5"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ncsv = "."', "is a directory"),
+    ('[parameters]\nA = { initial = 0.0, perturb = { field = "v", shape = [] } }',
+     "parameters.A: perturb.shape needs 1 component(s) for 'v'"),
+    ('[parameters]\nA = { initial = 0.0, perturb = { field = "rho", shape = ["x", "x*x"] } }',
+     "parameters.A: perturb.shape needs 1 component(s) for 'rho'"),
+    ('[parameters]\nalpha = { initial = 1.0, lower = nan }', "lower must be a number, got nan"),
+    ('[parameters]\nalpha = { initial = true }', "initial must be a number, got True"),
+    (TWIN_A + PTS + '[loss]\ntype = "l2"\nscale = inf', "loss.scale: must be finite, got inf"),
+    (TWIN_A + PTS + '[optimizer]\nrtol = -0.5', "optimizer.rtol: must be >= 0, got -0.5"),
+    (TWIN_A + PTS + '[optimizer]\ntarget = nan', "optimizer.target: must be finite, got nan"),
+    ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 1.0 }\n' + PTS,
+     "reference.twin: the twin's values {'alpha': 1.0} are the fit's start"),
+]
+
+
+@pytest.mark.parametrize("body,message", NONSENSE, ids=[
+    "perturb_named_alpha", "nan_point", "nan_scale", "field_number", "csv_number",
+    "csv_directory", "perturb_no_shape", "perturb_two_for_rho", "nan_lower", "bool_initial",
+    "inf_loss_scale", "negative_rtol", "nan_target", "twin_is_start"])
+def test_nonsense_in_a_calibration_file_is_refused(tmp_path, capsys, body, message):
+    test_bad_calibration_file_one_line_exit_2(tmp_path, capsys, body, message)
+
+
+def test_nonsense_outside_the_table_is_refused(tmp_path, capsys):
+    """A [case] t_end of inf (plan_steps' OverflowError), parameters = 5, a one-column or
+    non-UTF-8 CSV and a directory as the file gave tracebacks; a zero front tau a NaN
+    twin and a fit against it; an infinite upper bound read '(at its bound)'."""
+    from inverse.problem import CalibrationError, loads
+    with pytest.raises(CalibrationError, match="case.t_end: must be finite, got inf"):
+        problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": math.inf})
+    with pytest.raises(CalibrationError, match=r"parameters: must be a table \[parameters\]"):
+        loads("parameters = 5\n")
+    for name, data in (("one.csv", "x\n0.1\n0.2\n".encode()),
+                       ("latin.csv", "x,T \xb0C\n0.1,1\n".encode("latin-1"))):
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(CalibrationError, match="one column|cannot read"):
+            problem.read_csv(tmp_path / name)
+    with pytest.raises(CalibrationError, match="is a directory, not a calibration file"):
+        problem.load(tmp_path)
+    front = os.path.join(ROOT, "cases", "calibrate_dam_break_front.toml")
+    with pytest.raises(CalibrationError, match="observable.tau: must be a positive length"):
+        problem.load(front, {"observable.tau": 0.0})
+    with pytest.raises(CalibrationError, match="observable.floor: 10 is outside the domain"):
+        problem.load(front, {"observable.floor": 10.0})
+    fit = calibrate.Fit(theta={"a": 0.5}, loss=0.0, iterations=1, reason="target",
+                        initial_loss=1.0, history=[], compile_s=0.0, run_s=0.0)
+    assert "(at its bound)" not in calibrate.report(fit, bounds={"a": (0.05, math.inf)})
+    assert "(at its bound)" in calibrate.report(fit, bounds={"a": (0.05, 0.5)})
+    with pytest.raises(calibrate.StartError, match="5.0 is outside its bounds"):
+        calibrate.calibrate(lambda th: ((th["a"] - 0.5) ** 2, jnp.zeros((), jnp.uint8)),
+                            {"a": 5.0}, transforms={"a": transforms.bounded(0.0, 1.0)},
+                            iterations=1, log=lambda m: None)
+    with pytest.raises(ValueError, match="scale must be positive and finite"):
+        losses.l2(scale=math.inf)
 
 
 def test_progress_lines_every_n_iterations_after_a_pause_and_at_the_end():
