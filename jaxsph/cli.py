@@ -172,10 +172,17 @@ HDF5_NAMES = (".h5", ".hdf5")
 
 
 def output_problem(path: str, overwrite: bool, names: tuple = HDF5_NAMES,
-                   what: str = "HDF5") -> str | None:
+                   what: str = "HDF5", sidecar: str | None = None) -> str | None:
     """Why ``path`` cannot take a new output file ('FILE: message'), or None.  ``names``:
-    the endings its format goes under (a run's frames under 'x.json' would be HDF5)."""
+    the endings its format goes under (a run's frames under 'x.json' would be HDF5);
+    ``sidecar``: the ending of a file written beside it (a run's '.xdmf'), checked too,
+    so that a run does not fail after writing its frames."""
+    if not path:
+        return "--out: give a file name (an empty one was given)"
     parent = os.path.dirname(os.path.abspath(path))
+    side = os.path.splitext(path)[0] + sidecar if sidecar else None
+    if side and os.path.isdir(side):
+        return f"{path}: cannot write output: its {sidecar} file {side} is a directory"
     if os.path.isdir(path):
         return f"{path}: cannot write output: it is a directory"
     if not path.lower().endswith(names):
@@ -222,8 +229,9 @@ def main(argv=None, *, exit_at_once: bool = False) -> int:
         return inverse_cli.main(args)
     from .scene import SceneError, load
     t0 = time.perf_counter()
-    if getattr(args, "out", None) and not getattr(args, "resume", None):
-        problem = output_problem(args.out, args.overwrite)  # fail before compiling
+    if getattr(args, "out", None) is not None and not getattr(args, "resume", None):
+        # fail before compiling
+        problem = output_problem(args.out, args.overwrite, sidecar=".xdmf")
         if problem:
             return _err(problem)
     sets = list(args.set)
@@ -376,6 +384,8 @@ def _resume_plan(sc, path):
     import numpy as np
 
     from .output import read_checkpoint
+    if not os.path.exists(path):
+        raise ValueError("no such file")
     try:
         import h5py
         with h5py.File(path, "r") as f:
@@ -448,8 +458,9 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             return _err(f"{out}: cannot resume: cannot open for writing: {e}")
     else:
         n_left = sc.n_frames
-        out = args.out or sc.output or os.path.splitext(os.path.basename(sc.path))[0] + ".h5"
-        problem = output_problem(out, args.overwrite)
+        out = (args.out if args.out is not None else
+               sc.output or os.path.splitext(os.path.basename(sc.path))[0] + ".h5")
+        problem = output_problem(out, args.overwrite, sidecar=".xdmf")
         if problem:
             return _err(problem)
         try:

@@ -53,7 +53,8 @@ class SceneError(ValueError):
 def _suggest(name, choices) -> str:
     choices = [str(c) for c in choices]
     close = [c for c in choices if str(name) and (c.startswith(str(name)) or str(name) in c)]
-    close = close or difflib.get_close_matches(str(name), choices, n=1, cutoff=0.5)
+    # 0.6: 'colour' is not 'lo' (ratio 0.5)
+    close = close or difflib.get_close_matches(str(name), choices, n=1, cutoff=0.6)
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return f"{hint}; allowed: {', '.join(map(str, choices))}"
 
@@ -278,6 +279,20 @@ class Scene:
 
     def toml(self) -> str:
         return _toml.dumps(self.resolved())
+
+
+#: the scene key that sets a Params field, for messages (others: the field's name)
+_PARAM_KEYS = {"h_factor": "sph.h_factor", "c0": "eos.c0", "rho0": "eos.rho0",
+               "gamma": "eos.gamma", "gas_rt_m": "eos.gas_rt_m",
+               "mu": "effects.physical_viscosity.mu",
+               "alpha": "effects.artificial_viscosity.alpha",
+               "beta": "effects.artificial_viscosity.beta", "gravity": "effects.gravity"}
+
+
+#: what sets each time-step limit (jaxsph.timestep), for messages
+_SETS_LIMIT = {"force": "gravity, pressures, viscosity (the accelerations), h",
+               "cfl_viscous": "c0, alpha, beta, h",
+               "morris": "mu, densities, h"}
 
 
 def _short(a) -> float:
@@ -812,6 +827,9 @@ def _sides(t, dim) -> list:
     sides = t.get("sides", list, list(DEFAULT_SIDES[dim]))
     if not sides:
         raise t.err("sides", "no sides: the wall would have no particles")
+    twice = [sd for sd in sides if sides.count(sd) > 1]
+    if twice:  # a typo for another side, most often: that side would have no wall
+        raise t.err("sides", f"side {twice[0]!r} is given twice")
     return sides
 
 
@@ -995,6 +1013,10 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
         c0 = ht.get("c0", float, None, positive=True)
         gam = ht.get("gamma", float, None, positive=True)
         ht.finish()
+        if len(x) and surface < float(np.min(x[:, -1])):  # p = 0 everywhere: rho0, no balance
+            raise ht.err("surface", f"{surface:g} is below the block's lowest particle "
+                                    f"({float(np.min(x[:, -1])):.4g}): no particle is under "
+                                    f"it, so the density would be rho0 everywhere")
         hydro = (surface, g, rho0, c0, gam)
         rho = np.full(len(x), np.nan)  # filled in by _hydrostatic once the EOS is known
     if rho is None and model is not None and model.type == "repulsive":
@@ -1282,6 +1304,13 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     has_walls = bool(np.any(kind != 0))
     no_go = tuple(bx for b in blocks for bx in b.no_go) + tuple(_ghost_no_go(g, dim)
                                                               for g in ghosts)
+    big = float(np.finfo(f).max)  # c0 = 1e39 is inf in float32 (and mu = 1e300 in any)
+    for name, val in {"h_factor": h_factor, **prm}.items():
+        a = np.abs(np.asarray(val, float))
+        if not np.all(a <= big):
+            raise SceneError(f"{name} = {float(np.max(a)):.4g} is beyond {np.dtype(f).name} "
+                             f"(largest {big:.4g}); set scene.dtype = 'float64' or rescale",
+                             file=file, key=_PARAM_KEYS.get(name, name))
     params = Params.create(dim, f, h_factor=h_factor, **prm)
     eos = eos_mod.get(eos_name)
     u = None
@@ -1380,7 +1409,8 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
                if dt_given == "auto" and crit else "")
         raise SceneError(f"dt = {dt_target:.4g}{why} gives {n_total:.3g} steps to t_end = "
                          f"{t_end:g}, more than {MAX_STEPS:,}: check the constants that "
-                         f"set it (c0, densities, h) or shorten t_end", file=file,
+                         f"set it ({_SETS_LIMIT.get(crit, 'c0, densities, h')}) or shorten "
+                         f"t_end", file=file,
                          key="time.dt")
     # steps per neighbour block: particles may move skin/4 per block
     vmax0 = float(np.max(np.linalg.norm(v, axis=1))) if len(v) else 0.0

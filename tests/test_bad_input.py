@@ -428,3 +428,60 @@ def test_a_pressure_or_energy_without_an_energy_eos_is_refused(capsys, key):
     line = _one_error_line(capsys, main(["info", path, "--set", f"block.0.{key}=99.0"]))
     assert (f"{path}: block[0].{key}: EOS 'linear' has no internal energy and sets p from "
             f"the density") in line
+
+
+TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
+TANK = os.path.join(ROOT, "cases", "hydrostatic_tank_2d.toml")
+
+
+@pytest.mark.parametrize("case,sets,message", [
+    # inf in float32: the run started with NaN pressures, a limit dropped out of dt
+    (TG, ["eos.c0=1e39"], "eos.c0: c0 = 1e+39 is beyond float32"),
+    (TG, ["effects.physical_viscosity.mu=1e39"],
+     "effects.physical_viscosity.mu: mu = 1e+39 is beyond float32"),
+    # a typo for 'right': the tank lost its right wall without a word
+    (TANK, ['block.1.sides=["left", "left", "bottom"]'], "block[1].sides: side 'left' is "
+                                                        "given twice"),
+    # no particle under the surface: rho0 everywhere, no hydrostatic balance
+    (TANK, ["block.0.hydrostatic.surface=-1.0"],
+     "block[0].hydrostatic.surface: -1 is below the block's lowest particle"),
+])
+def test_constants_and_walls_that_ran_as_nonsense(capsys, case, sets, message):
+    rc = main(["info", case, *sum([["--set", s] for s in sets], [])])
+    assert message in _one_error_line(capsys, rc)
+
+
+def test_outputs_refused_before_the_run(tmp_path, capsys):
+    """--out "" wrote the default name; an .xdmf sidecar that cannot be written failed
+    after the frames were (the .h5 left behind refused the next try); a missing file to
+    resume was 'not a jaxsph output file'."""
+    run = ["run", TG, "--set", "block.0.dx=0.1", "--t-end", "0.01", "--quiet"]
+    assert "--out: give a file name" in _one_error_line(capsys, main(run + ["--out", ""]))
+    (tmp_path / "o.xdmf").mkdir()
+    line = _one_error_line(capsys, main(run + ["--out", str(tmp_path / "o.h5")]))
+    assert "its .xdmf file" in line and "is a directory" in line
+    assert not (tmp_path / "o.h5").exists()
+    line = _one_error_line(capsys, main(run + ["--resume", str(tmp_path / "none.h5")]))
+    assert "cannot resume: no such file" in line
+    sweep = ["sweep", TG, "--set", "block.0.dx=0.1", "--param", "mu=0.01,0.02", "--out", ""]
+    assert "--out: give a file name" in _one_error_line(capsys, main(sweep))
+
+
+def test_ctrl_c_while_jax_loads_is_one_line_and_status_130():
+    """The console script (jaxsph._entry) loads JAX with SIGINT recorded: a Ctrl-C then
+    printed a traceback through jaxsph/__init__ -> jax, or landed in one of JAX's gc
+    callbacks, was ignored, and the command ran on with status 0."""
+    import signal
+    import time
+    code = "import sys; sys.argv = ['jaxsph', 'info', sys.argv[1]]; " \
+           "from jaxsph._entry import entry; entry()"
+    for delay in (0.3, 0.8):
+        p = subprocess.Popen([sys.executable, "-c", code, TG], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                             env={**os.environ, "PYTHONPATH": ROOT})
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 130 and err.strip().splitlines() == [
+            "jaxsph: interrupted (SIGINT)"], (delay, p.returncode, err)
+        assert out == ""
