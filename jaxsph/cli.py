@@ -161,7 +161,10 @@ def _constants(sc) -> str:
     with neighbours.quiet():
         read = params_read(sc.cfg, sc.state, sc.params, search.allocate(sc.state.x).idx)
     def fmt(a):  # the shortest decimal that round-trips in the run's precision
-        one = lambda b: np.format_float_positional(b, unique=True, trim="-")  # noqa: E731
+        def one(b):  # positional (0.0001, 1300), scientific beyond (1e-30, not 0.00...01)
+            fmt = (np.format_float_positional if b == 0 or 1e-4 <= abs(b) < 1e16 else
+                   np.format_float_scientific)
+            return fmt(b, unique=True, trim="-")
         return one(a[()]) if a.ndim == 0 else "[" + ", ".join(one(b) for b in a) + "]"
     return ", ".join(f"{f.name} {fmt(np.asarray(getattr(sc.params, f.name)))}"
                      for f in dataclasses.fields(sc.params) if f.name in read)

@@ -318,7 +318,10 @@ def parse_override(text: str):
 
 def _apply_override(raw, keys, val, file):
     d = raw
-    for k in keys[:-1]:
+    for n, k in enumerate(keys[:-1]):
+        if isinstance(d, list) and not all(isinstance(b, dict) for b in d):  # a vector
+            raise SceneError(f"{keys[n - 1]!r} is a value (a list): set it whole, e.g. "
+                             f"{'.'.join(keys[:n])}=[...]", file=file, key=".".join(keys))
         if isinstance(d, list):  # [[block]] tables: by index or by name
             named = [b for b in d if isinstance(b, dict) and b.get("name") == k]
             if len(named) > 1:
@@ -341,8 +344,15 @@ def _apply_override(raw, keys, val, file):
         if not isinstance(d, (dict, list)):
             raise SceneError(f"{k!r} is a value, not a table", file=file,
                              key=".".join(keys))
-    if isinstance(d, list):
+    if isinstance(d, list) and not all(isinstance(b, dict) for b in d):  # a vector
+        raise SceneError(f"{keys[-2]!r} is a value (a list): set it whole, e.g. "
+                         f"{'.'.join(keys[:-1])}=[...]", file=file, key=".".join(keys))
+    if isinstance(d, list) and (keys[-1].isdigit() or any(
+            isinstance(b, dict) and b.get("name") == keys[-1] for b in d)):
         raise SceneError("cannot set a whole block", file=file, key=".".join(keys))
+    if isinstance(d, list):  # block.dx: which block?
+        raise SceneError(f"name the block: {'.'.join(keys[:-1])}.0.{keys[-1]} (its index) or "
+                         f"{'.'.join(keys[:-1])}.NAME.{keys[-1]}", file=file, key=".".join(keys))
     d[keys[-1]] = val
 
 
@@ -675,7 +685,8 @@ def _build(raw: dict, file: str) -> Scene:
         if periodic[a] and (hi[a] - lo[a]) < 2.0 * (kappa * h_max + skin_h * h_max):
             raise SceneError(
                 f"periodic axis {a} is {hi[a] - lo[a]:.4g} long, shorter than twice the "
-                f"kernel support plus skin ({2 * (kappa + skin_h) * h_max:.4g})",
+                f"kernel support plus skin ({2 * (kappa + skin_h) * h_max:.4g}): enlarge "
+                f"the domain, or lower sph.h_factor or the blocks' dx (h_max {h_max:.4g})",
                 file=file, key="domain.hi")
 
     density_range, growth = _density_range(raw, eos_name, prm["rho0"], blocks, file)

@@ -485,3 +485,14 @@ def test_ctrl_c_while_jax_loads_is_one_line_and_status_130():
         assert p.returncode == 130 and err.strip().splitlines() == [
             "jaxsph: interrupted (SIGINT)"], (delay, p.returncode, err)
         assert out == ""
+
+
+@pytest.mark.parametrize("override,message", [
+    # both said 'cannot set a whole block'; an entry of a string vector gave a TypeError
+    ("block.0.velocity.0=1", "'velocity' is a value (a list): set it whole"),
+    ("block.0.velocity.0.x=1", "'velocity' is a value (a list): set it whole"),
+    ("block.dx=0.1", "name the block: block.0.dx (its index) or block.NAME.dx"),
+    ("block.0=5", "block.0: cannot set a whole block"),
+])
+def test_set_paths_that_are_not_keys_say_why(capsys, override, message):
+    assert message in _one_error_line(capsys, main(["info", TG, "--set", override]))
