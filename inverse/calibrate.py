@@ -429,6 +429,10 @@ def _apply(opt, g, state, z, value, value_fn):
 
 def report(fit: Fit, *, reference: dict | None = None, bounds: dict | None = None) -> str:
     """A table of the fitted values (with the reference, e.g. a twin's truth)."""
+    if not fit.history and fit.reason == "flags":  # nothing was fitted: no row is a fit
+        at = ", ".join(f"{n} = {v:.6g}" for n, v in fit.theta.items())
+        return (f"no fit: the start ({at}) already fails (guard flags or a non-finite loss "
+                f"or gradient; the log line above says which); compile {fit.compile_s:.1f} s")
     lines = [f"{'parameter':<12} {'fitted':>12}" + (f" {'truth':>12} {'error':>9}"
                                                    if reference else "")]
     for n, v in fit.theta.items():

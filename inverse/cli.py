@@ -123,7 +123,9 @@ def _calibrate(args) -> int:
             _write_history(hist, fit, pb)
         except OSError as e:
             return _err(f"cannot write history {hist}: {e}")
-        log(f"jaxsph: history ({len(fit.history)} iterations) -> {hist}")
+        n = len(fit.history)  # the start is iterate 0
+        log(f"jaxsph: history ({n} iterate{'s' if n != 1 else ''}"
+            f"{f', 0 to {n - 1}' if n > 1 else ''}) -> {hist}")
     if stops:
         return 128 + int(stops[0])
     return 0 if fit.reason != "flags" else 1

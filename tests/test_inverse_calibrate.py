@@ -499,6 +499,14 @@ def test_nonsense_outside_the_table_is_refused(tmp_path, capsys):
         losses.l2(scale=math.inf)
 
 
+def test_a_start_that_fails_reports_no_fit():
+    """A start that trips the guards was listed as 'fitted' beside a NaN loss."""
+    loss = lambda th: ((th["a"] - 3.0) ** 2, jnp.asarray(2, jnp.uint8))  # noqa: E731
+    fit = calibrate.calibrate(loss, {"a": 80.0}, iterations=3, log=lambda m: None)
+    assert fit.reason == "flags" and not fit.history
+    assert calibrate.report(fit).startswith("no fit: the start (a = 80) already fails")
+
+
 def test_progress_lines_every_n_iterations_after_a_pause_and_at_the_end():
     """Iteration 0, every log_every-th, and the last (the budget's, here 15) always; with
     log_seconds = 0 (every iteration of a fit whose iterations take minutes) each one."""
