@@ -417,6 +417,7 @@ def _resume_plan(sc, path):
 
 def _checkpoint_payload(sim):
     c = sim.checkpoint()
+    c.pop("step")  # the writer records each frame's step itself
     arrays = {f"carry.{k}": v for k, v in c.pop("carry").items()}
     arrays.update({f"nbrs.{k}": v for k, v in c.pop("nbrs").items()})
     return arrays, c

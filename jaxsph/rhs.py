@@ -36,13 +36,13 @@ import jax
 import jax.numpy as jnp
 
 from . import (body_force, density, energy, eos as eos_mod, kernels, pressure, shifting,
-               tiles, viscosity, walls)
+               smoothing, tiles, viscosity, walls)
 from .pairs import Pairs
 from .smoothing import pair_kernel, particle_h
 from .state import FLUID, Config, Params, State
 from .terms import Context
 
-__all__ = ["TERMS", "Rates", "Aux", "make_rhs"]
+__all__ = ["TERMS", "Rates", "Aux", "make_rhs", "check_config"]
 
 TERMS = {
     "pressure": pressure.pressure,
@@ -111,6 +111,52 @@ def _grad_h_kernel(pairs, state, params, cfg, kern):
     return rho, h, 0.5 * (w_i + w_j), 0.5 * (f_i + f_j), f_i, f_j, omega
 
 
+#: Config fields chosen from a fixed set (the registries they index)
+CHOICES = {
+    "density": ("continuity", *density.SUMMATIONS),
+    "pressure_gradient": tuple(pressure.FORMS),
+    "smoothing": ("constant", "variable"),
+    "symmetrisation": tuple(smoothing.SYMMETRISATIONS),
+    "energy_form": tuple(energy.FORMS),
+    "neighbour_format": ("sparse", "dense"),
+    "layout": ("soa", "aos"),
+    "dtype": ("float32", "float64"),
+}
+
+
+def check_config(cfg: Config) -> None:
+    """ValueError for a Config that names no registered choice or whose geometry does
+    not hang together, before a term indexes a registry with it: a misspelt density
+    ('sph') froze the density (any unknown name fell through to carrying it), others
+    failed deep inside with a KeyError or a broadcasting error."""
+    for name, allowed in CHOICES.items():
+        v = getattr(cfg, name)
+        if v not in allowed:
+            raise ValueError(f"Config.{name} = {v!r}; choose one of {', '.join(allowed)}")
+    if cfg.dim not in (1, 2, 3):
+        raise ValueError(f"Config.dim = {cfg.dim!r}; jaxsph runs in 1, 2 or 3 dimensions")
+    for name in ("lo", "hi", "periodic", "effects"):
+        v = getattr(cfg, name)
+        if not isinstance(v, tuple):
+            raise ValueError(f"Config.{name} must be a tuple (the Config is hashed), got "
+                             f"{type(v).__name__} {v!r}")
+    for name in ("lo", "hi", "periodic"):
+        if len(getattr(cfg, name)) != cfg.dim:
+            raise ValueError(f"Config.{name} has {len(getattr(cfg, name))} entries for "
+                             f"dim = {cfg.dim}")
+    if not all(h > l for l, h in zip(cfg.lo, cfg.hi)):
+        raise ValueError(f"Config.hi {cfg.hi} must be above Config.lo {cfg.lo} on every axis")
+    if not (isinstance(cfg.rebuild_every, int) and cfg.rebuild_every >= 1):
+        raise ValueError(f"Config.rebuild_every = {cfg.rebuild_every!r}; give a whole "
+                         f"number of steps >= 1")
+    if cfg.density == "continuity" and "continuity" not in cfg.effects:
+        raise ValueError("Config.density = 'continuity' integrates d rho/dt: add "
+                         "'continuity' to Config.effects (the scene loader does)")
+    if cfg.density != "continuity" and "continuity" in cfg.effects:
+        raise ValueError(f"Config.effects has 'continuity', but Config.density = "
+                         f"{cfg.density!r} sums the density")
+
+
 @functools.lru_cache(maxsize=64)
 def make_rhs(cfg: Config, remat: bool = False):
     """rhs(state, params, idx) -> (Rates, Aux) for the static configuration ``cfg``.
@@ -122,6 +168,7 @@ def make_rhs(cfg: Config, remat: bool = False):
 
     Memoised on ``cfg`` (a pure function of it): equal configurations get the same
     function, so JAX's compilation caches serve every program built on it."""
+    check_config(cfg)
     kern = kernels.get(cfg.kernel)
     eos = eos_mod.get(cfg.eos)
     unknown = [e for e in cfg.effects if e not in TERMS]

@@ -53,8 +53,9 @@ class SceneError(ValueError):
 def _suggest(name, choices) -> str:
     choices = [str(c) for c in choices]
     close = [c for c in choices if str(name) and (c.startswith(str(name)) or str(name) in c)]
-    # 0.6: 'colour' is not 'lo' (ratio 0.5)
+    # 0.6: 'colour' is not 'lo' (ratio 0.5); 'cubc' is 'cub'ic_spline (a shared start)
     close = close or difflib.get_close_matches(str(name), choices, n=1, cutoff=0.6)
+    close = close or [c for c in choices if len(str(name)) >= 3 and c[:3] == str(name)[:3]]
     hint = f" (did you mean {close[0]!r}?)" if close else ""
     return f"{hint}; allowed: {', '.join(map(str, choices))}"
 
@@ -1316,12 +1317,12 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     no_go = tuple(bx for b in blocks for bx in b.no_go) + tuple(_ghost_no_go(g, dim)
                                                               for g in ghosts)
     big = float(np.finfo(f).max)  # c0 = 1e39 is inf in float32 (and mu = 1e300 in any)
-    for name, val in {"h_factor": h_factor, **prm}.items():
+    for pname, val in {"h_factor": h_factor, **prm}.items():  # (not `name`: the scene's)
         a = np.abs(np.asarray(val, float))
         if not np.all(a <= big):
-            raise SceneError(f"{name} = {float(np.max(a)):.4g} is beyond {np.dtype(f).name} "
+            raise SceneError(f"{pname} = {float(np.max(a)):.4g} is beyond {np.dtype(f).name} "
                              f"(largest {big:.4g}); set scene.dtype = 'float64' or rescale",
-                             file=file, key=_PARAM_KEYS.get(name, name))
+                             file=file, key=_PARAM_KEYS.get(pname, pname))
     params = Params.create(dim, f, h_factor=h_factor, **prm)
     eos = eos_mod.get(eos_name)
     u = None

@@ -532,6 +532,15 @@ class Simulation:
         compression beyond that (an implosion)."""
         if debug:
             cfg = cfg.replace(rebuild_every=1)
+        from .rhs import check_config
+        from .state import check_state
+        check_config(cfg)
+        check_state(state, cfg)
+        if steps_per_frame % cfg.rebuild_every:  # a frame is whole blocks
+            raise ValueError(f"steps_per_frame = {steps_per_frame} is not a multiple of "
+                             f"cfg.rebuild_every = {cfg.rebuild_every} (a frame ran "
+                             f"{steps_per_frame // cfg.rebuild_every * cfg.rebuild_every} "
+                             f"steps and said {steps_per_frame})")
         self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
         self.cfg, self.params = cfg, params
         why = check_h_factor(float(params.h_factor), cfg)
@@ -599,7 +608,8 @@ class Simulation:
                 "rebuild_every": int(self.cfg.rebuild_every),
                 "capacity_multiplier": float(self._cap_mult),
                 "cell_list_capacity": -1 if cl is None else int(cl),
-                "initial_occupancy": int(self.initial_occupancy)}
+                "initial_occupancy": int(self.initial_occupancy),
+                "step": int(getattr(self, "step", self.first_step))}
 
     def _restore_nbrs(self, resume):
         ref = np.asarray(resume["nbrs"]["reference_position"])
@@ -619,6 +629,13 @@ class Simulation:
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
         dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
+        # the steps use params.dt; times, the dt re-check and messages use t_frame / spf
+        # (an output time off by params.dt's ratio to it, a violation missed or invented)
+        tol = 1e-6 if jnp.asarray(self.params.dt).dtype == jnp.float32 else 1e-12
+        if not abs(float(self.params.dt) - dt) <= tol * dt:
+            raise ValueError(f"params.dt = {float(self.params.dt):.9g} differs from t_frame / "
+                             f"steps_per_frame = {dt:.9g}: the steps use params.dt; give "
+                             f"steps_per_frame = t_frame / dt (jaxsph.simulate.plan_steps)")
         step = self.first_step
         if writer and write_initial:
             writer(self._folded(self.carry.state), self.aux(self.carry.state), self.t0, step)
@@ -660,6 +677,7 @@ class Simulation:
                 self._fail(bad_state, flags, int(first_bad), dt, fallback=carry.state)
             self.carry, self.nbrs = carry, nbrs
             step += self.spf
+            self.step = step  # the step reached (checkpoint())
             frame += 1
             self._frame_reallocs = 0
             self.stats.steps += self.spf

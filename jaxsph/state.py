@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["State", "Params", "Config", "FLUID", "WALL", "replace", "PARAM_DOMAINS",
+__all__ = ["State", "Params", "Config", "check_state", "FLUID", "WALL", "replace", "PARAM_DOMAINS",
            "domain_error", "DOMAINS"]
 
 #: ``State.kind`` codes.  0 is fluid; k >= 1 is a wall particle of ``Config.walls[k-1]``
@@ -111,8 +111,38 @@ class Params:
         unknown = set(values) - set(defaults)
         if unknown:
             raise TypeError(f"unknown parameters {sorted(unknown)}; known: {sorted(defaults)}")
+        if not jnp.issubdtype(dtype, jnp.floating):  # int32 made dt and phi_factor 0
+            raise TypeError(f"Params are floating-point constants, not {jnp.dtype(dtype)}")
         defaults.update(values)
+        g = np.shape(defaults["gravity"])
+        if g != (dim,):  # a scalar or 1-vector broadcast over every axis: a diagonal pull
+            raise ValueError(f"gravity has shape (d,) = ({dim},) in {dim}D, got shape {g}")
         return cls(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
+
+
+def check_state(state: "State", cfg: "Config") -> None:
+    """ValueError where ``state`` does not fit ``cfg`` (every per-particle field has N
+    rows, vectors have d columns, the floating type is cfg.dtype's): a v of shape (N, 3)
+    in 2D, a rho of N - 1 entries or a float kind ran, or failed deep inside."""
+    n, d = state.x.shape[0], cfg.dim
+    want = jnp.dtype(cfg.float_dtype)
+    if state.x.ndim != 2 or state.x.shape[1] != d:
+        raise ValueError(f"State.x has shape {tuple(state.x.shape)}; expected (N, {d})")
+    for name, shape in (("x", (n, d)), ("v", (n, d)), ("rho", (n,)), ("m", (n,)), ("kind", (n,)),
+                        ("u", (n,)), ("h", (n,))):
+        a = getattr(state, name)
+        if a is None:
+            continue
+        if tuple(a.shape) != shape:
+            raise ValueError(f"State.{name} has shape {tuple(a.shape)}; expected {shape}")
+        if name == "kind":
+            if not jnp.issubdtype(a.dtype, jnp.integer):
+                raise ValueError(f"State.kind must be integer codes (0 fluid), got {a.dtype}")
+        elif a.dtype != want:
+            raise ValueError(
+                f"State.{name} is {a.dtype}, but Config.dtype is {cfg.dtype!r}"
+                + (" (float64 needs jax.config.update('jax_enable_x64', True) before "
+                   "the arrays are made)" if want == jnp.float64 else ""))
 
 
 #: Where each model constant is physical, as a scene file holds it ('positive': > 0,

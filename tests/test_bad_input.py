@@ -496,3 +496,78 @@ def test_ctrl_c_while_jax_loads_is_one_line_and_status_130():
 ])
 def test_set_paths_that_are_not_keys_say_why(capsys, override, message):
     assert message in _one_error_line(capsys, main(["info", TG, "--set", override]))
+
+
+def _tg_small():
+    from jaxsph.scene import load
+    return load(TG, ["block.0.dx=0.1"], t_end=0.02)
+
+
+@pytest.mark.parametrize("what,message", [
+    ("dt", "params.dt = 0.00444444455 differs from t_frame / steps_per_frame"),
+    ("spf", "steps_per_frame = 7 is not a multiple of cfg.rebuild_every = 5"),
+    ("density", "Config.density = 'sph'; choose one of continuity"),
+    ("continuity", "Config.density = 'continuity' integrates d rho/dt: add 'continuity'"),
+    ("lo_list", "Config.lo must be a tuple"),
+    ("hi_below_lo", "Config.hi (-1.0, -1.0) must be above Config.lo"),
+    ("v_3d", "State.v has shape (100, 3); expected (100, 2)"),
+    ("float64", "State.x is float32, but Config.dtype is 'float64'"),
+])
+def test_a_simulation_refuses_inputs_that_do_not_fit(what, message):
+    """User testing (12-24): each of these ran (a dt of 2x reported times at half the
+    motion, a misspelt density froze rho, a 3D v in 2D) or failed deep inside."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxsph.simulate import Simulation
+    sc = _tg_small()
+    cfg, state, params, spf = sc.cfg, sc.state, sc.params, sc.steps_per_frame
+    if what == "dt":
+        params = dataclasses.replace(params, dt=jnp.asarray(2 * float(params.dt), jnp.float32))
+    elif what == "spf":
+        cfg, spf = cfg.replace(rebuild_every=5), 7
+    elif what == "density":
+        cfg = cfg.replace(density="sph")
+    elif what == "continuity":
+        cfg = cfg.replace(effects=tuple(e for e in cfg.effects if e != "continuity"))
+    elif what == "lo_list":
+        cfg = cfg.replace(lo=list(cfg.lo))
+    elif what == "hi_below_lo":
+        cfg = cfg.replace(hi=(-1.0, -1.0))
+    elif what == "v_3d":
+        state = dataclasses.replace(state, v=jnp.zeros((sc.n_particles, 3), jnp.float32))
+    elif what == "float64":
+        cfg = cfg.replace(dtype="float64")
+    with pytest.raises(ValueError, match=re.escape(message)):
+        Simulation(cfg, state, params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                   steps_per_frame=spf, log=lambda m: None).run()
+
+
+def test_params_refuse_a_gravity_of_another_dimension_and_integer_types():
+    import jax.numpy as jnp
+
+    from jaxsph.state import Params
+    for g in (-9.81, [-9.81], [0.0, 0.0, -9.81]):  # a scalar pulled along the diagonal
+        with pytest.raises(ValueError, match=r"gravity has shape \(d,\) = \(2,\) in 2D"):
+            Params.create(2, gravity=g)
+    with pytest.raises(TypeError, match="floating-point constants, not int32"):
+        Params.create(2, jnp.int32)  # dt and phi_factor became 0
+
+
+def test_a_simulation_checkpoint_resumes_bit_for_bit():
+    """checkpoint() had no 'step' (its docstring promised it): resume=checkpoint() failed
+    with a KeyError."""
+    import numpy as np
+
+    from jaxsph.simulate import Simulation
+    sc = _tg_small()
+    kw = dict(t_frame=sc.t_frame, steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    straight = Simulation(sc.cfg, sc.state, sc.params, n_frames=2, **kw).run()
+    first = Simulation(sc.cfg, sc.state, sc.params, n_frames=1, **kw)
+    first.run()
+    ck = first.checkpoint()
+    assert ck["step"] == sc.steps_per_frame
+    resumed = Simulation(sc.cfg, first.carry.state, sc.params, n_frames=1, resume=ck,
+                         step0=ck["step"], **kw).run()
+    np.testing.assert_array_equal(np.asarray(resumed.x), np.asarray(straight.x))

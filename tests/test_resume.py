@@ -210,7 +210,7 @@ def test_resume_refuses_another_scene(tmp_path, capsys, uninterrupted):
         f"jaxsph: error: {part}: cannot resume: the file holds 400 particles, the scene 100")
     rc = main(["run", TG, "--resume", str(tmp_path / "none.h5"), "--quiet", *TG_ARGS])
     assert rc == 2
-    assert "cannot resume: not a jaxsph output file" in capsys.readouterr().err
+    assert "cannot resume: no such file" in capsys.readouterr().err
     rc = main(["run", TG, "--resume", part, "--quiet", *TG_ARGS])  # already complete
     assert rc == 0
     after = output.read(part)  # a refused resume leaves the file as it was
