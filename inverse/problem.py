@@ -658,7 +658,8 @@ def _observable(kind, fields, cfg, where, otab, model, file):
             raise CalibrationError("a probe needs point = [...]", file=file,
                                    key="observable.point")
         if not (isinstance(point, list) and len(point) == cfg.dim and all(
-                isinstance(v, (int, float)) for v in point)):
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                for v in point)):
             raise CalibrationError(f"give the probe's {cfg.dim} coordinates, got {point!r}",
                                    file=file, key="observable.point")
         _inside([point], cfg, file, "observable.point")

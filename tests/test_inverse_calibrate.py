@@ -452,6 +452,8 @@ NONSENSE = [
     ('[parameters]\nalpha = { initial = true }', "initial must be a number, got True"),
     (TWIN_A + PTS + '[loss]\ntype = "l2"\nscale = inf', "loss.scale: must be finite, got inf"),
     (TWIN_A + PTS + '[optimizer]\nrtol = -0.5', "optimizer.rtol: must be >= 0, got -0.5"),
+    (TWIN_A + '[observable]\ntype = "probe"\npoint = [true]\ntimes = [0.002]',
+     "observable.point: give the probe's 1 coordinates, got [True]"),
     (TWIN_A + PTS + '[optimizer]\ntarget = nan', "optimizer.target: must be finite, got nan"),
     ('[parameters]\nalpha = { initial = 1.0 }\n[reference]\ntwin = { alpha = 1.0 }\n' + PTS,
      "reference.twin: the twin's values {'alpha': 1.0} are the fit's start"),
@@ -461,7 +463,7 @@ NONSENSE = [
 @pytest.mark.parametrize("body,message", NONSENSE, ids=[
     "perturb_named_alpha", "nan_point", "nan_scale", "field_number", "csv_number",
     "csv_directory", "perturb_no_shape", "perturb_two_for_rho", "nan_lower", "bool_initial",
-    "inf_loss_scale", "negative_rtol", "nan_target", "twin_is_start"])
+    "inf_loss_scale", "negative_rtol", "probe_point_bool", "nan_target", "twin_is_start"])
 def test_nonsense_in_a_calibration_file_is_refused(tmp_path, capsys, body, message):
     test_bad_calibration_file_one_line_exit_2(tmp_path, capsys, body, message)
 
