@@ -45,7 +45,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jaxsph import dependence, eos, initial, neighbours, simulate, timestep, walls
 from jaxsph.cli import format_duration
 from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
-from jaxsph.state import domain_error
+from jaxsph.state import beyond_dtype, domain_error
 
 from . import observables
 from .problem import PARAM_NAMES, suggest
@@ -387,12 +387,9 @@ def check_values(values: dict, eos_name: str | None = None, dtype: str | None = 
         why = eos.domain_error(eos_name, name, v) if eos_name else domain_error(name, v)
         if why:
             raise SweepError(f"--param {why}, which no scene file would accept")
-        if dtype is not None:
-            big = float(np.finfo(dtype).max)
-            over = np.abs(np.asarray(v, float)) > big
-            if np.any(over):
-                raise SweepError(f"--param {name}: {float(np.asarray(v)[over][0]):g} is beyond "
-                                 f"{dtype} (largest {big:.4g}); set scene.dtype = 'float64'")
+        why = None if dtype is None else beyond_dtype(v, dtype)
+        if why:
+            raise SweepError(f"--param {name}: {why}; set scene.dtype = 'float64'")
 
 
 def check_observable(observable: str, cfg) -> None:

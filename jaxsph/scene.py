@@ -920,6 +920,10 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     for a in range(dim):
         if not bhi[a] > blo[a]:
             raise t.err("hi", f"hi[{a}] = {bhi[a]} must exceed lo[{a}] = {blo[a]}")
+    if shape != "frame" and "layers" in t.data:  # said "unknown key" on a fluid block
+        raise t.err("layers", f"layers are for shape = 'frame' walls (rows of dummy "
+                    f"particles around lo..hi); this block is a {shape!r}"
+                    + (" of fluid" if kind == 0 else ""))
     if shape == "box" and "sides" in t.data:
         raise t.err("sides", "sides are for shape = 'frame' or 'surface' (particles "
                     "around or on the box); a 'box' wall fills lo..hi")
@@ -1290,7 +1294,7 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
 
     from . import eos as eos_mod, neighbours, timestep
     from .simulate import initial_carry, plan_steps
-    from .state import Config, Params, State
+    from .state import Config, Params, State, beyond_dtype
 
     f = jnp.float64 if dtype == "float64" else jnp.float32
     x = np.concatenate([b.x for b in blocks])
@@ -1316,12 +1320,10 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     has_walls = bool(np.any(kind != 0))
     no_go = tuple(bx for b in blocks for bx in b.no_go) + tuple(_ghost_no_go(g, dim)
                                                               for g in ghosts)
-    big = float(np.finfo(f).max)  # c0 = 1e39 is inf in float32 (and mu = 1e300 in any)
     for pname, val in {"h_factor": h_factor, **prm}.items():  # (not `name`: the scene's)
-        a = np.abs(np.asarray(val, float))
-        if not np.all(a <= big):
-            raise SceneError(f"{pname} = {float(np.max(a)):.4g} is beyond {np.dtype(f).name} "
-                             f"(largest {big:.4g}); set scene.dtype = 'float64' or rescale",
+        why = beyond_dtype(val, f)  # c0 = 1e39 is inf in float32 (and mu = 1e300 in any)
+        if why:
+            raise SceneError(f"{pname} = {why}; set scene.dtype = 'float64' or rescale",
                              file=file, key=_PARAM_KEYS.get(pname, pname))
     params = Params.create(dim, f, h_factor=h_factor, **prm)
     eos = eos_mod.get(eos_name)
@@ -1353,11 +1355,10 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     hvals = None
     if smoothing == "variable":
         hvals = h_factor * (m / rho) ** (1.0 / dim)
-    big = float(np.finfo(f).max)  # what the run's dtype holds (1e39 is inf in float32)
     for what, a in (("velocity", v), ("density", rho), ("mass", m), ("energy", u)):
-        if a is not None and not np.all(np.abs(a) <= big):
-            raise SceneError(f"initial {what} up to {float(np.max(np.abs(a))):.4g} is beyond "
-                             f"{np.dtype(f).name} (largest {big:.4g}); set scene.dtype = 'float64' or "
+        why = None if a is None else beyond_dtype(a, f)
+        if why:
+            raise SceneError(f"initial {what} up to {why}; set scene.dtype = 'float64' or "
                              f"rescale", file=file, key="block")
     state = State(x=jnp.asarray(x, f), v=jnp.asarray(v, f), rho=jnp.asarray(rho, f),
                   m=jnp.asarray(m, f), kind=jnp.asarray(kind),

@@ -39,7 +39,7 @@ from . import eos as eos_mod, integrators, kernels, neighbours, walls
 from .integrators import Carry
 from .pairs import displacement_fn
 from .rhs import make_rhs
-from .state import Config, Params, State
+from .state import Config, Params, State, check_state
 
 __all__ = ["CHECKPOINTS", "FLAGS", "SimulationError", "make_step", "make_chunk", "make_rollout",
            "rhs_program", "initial_carry",
@@ -385,7 +385,8 @@ def make_rollout(cfg: Config, search, n_steps: int, *, checkpoint: str = "block"
 
     ``n_steps`` must be a multiple of ``cfg.rebuild_every``.  The neighbour list's
     capacity is fixed by ``nbrs`` (allocate it with :meth:`NeighbourSearch.allocate`);
-    check ``flags`` (0 = clean) before trusting the result.
+    check ``flags`` (0 = clean) before trusting the result.  ``state`` must fit ``cfg``
+    (:func:`jaxsph.state.check_state`, checked when the rollout is traced).
     """
     if n_steps % cfg.rebuild_every:
         raise ValueError(f"n_steps={n_steps} is not a multiple of rebuild_every="
@@ -394,6 +395,7 @@ def make_rollout(cfg: Config, search, n_steps: int, *, checkpoint: str = "block"
     chunk = make_chunk(cfg, search, n_steps // cfg.rebuild_every, checkpoint=checkpoint)
 
     def rollout(state, params, nbrs):
+        check_state(state, cfg)  # shapes and dtypes: static, so once per trace
         nbrs = search.update(state.x, nbrs)
         carry = init(state, params, nbrs.idx)
         carry, nbrs, flags, _ = chunk(carry, nbrs, params, 0)
@@ -533,7 +535,6 @@ class Simulation:
         if debug:
             cfg = cfg.replace(rebuild_every=1)
         from .rhs import check_config
-        from .state import check_state
         check_config(cfg)
         check_state(state, cfg)
         if steps_per_frame % cfg.rebuild_every:  # a frame is whole blocks

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["State", "Params", "Config", "check_state", "FLUID", "WALL", "replace", "PARAM_DOMAINS",
-           "domain_error", "DOMAINS"]
+           "domain_error", "DOMAINS", "beyond_dtype"]
 
 #: ``State.kind`` codes.  0 is fluid; k >= 1 is a wall particle of ``Config.walls[k-1]``
 #: (fixed in space; its velocity is the wall's prescribed velocity).
@@ -178,6 +178,21 @@ def domain_error(name: str, value, domain: Optional[str] = None) -> Optional[str
     if bad.size:
         return f"{name} must be {what}, got {bad.flat[0]:g}"
     return None
+
+
+def beyond_dtype(value, dtype) -> Optional[str]:
+    """'1e+39 is beyond float32 (largest 3.403e+38)' where some entry of ``value`` (a
+    number or array; NaN counts) is not held by the floating ``dtype``, else None.
+
+    A constant or field given in float64 turns to inf when the run casts it (c0 = 1e39
+    in float32), and the run then fails far from the cause; scene files and sweeps
+    refuse such values with this phrase."""
+    big = float(np.finfo(dtype).max)
+    a = np.abs(np.asarray(value, dtype=float))
+    bad = a[~(a <= big)]
+    if not bad.size:
+        return None
+    return f"{float(np.max(bad)):.4g} is beyond {np.dtype(dtype).name} (largest {big:.4g})"
 
 
 @dataclass(frozen=True)

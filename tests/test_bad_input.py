@@ -288,6 +288,9 @@ ROWS = [
                                  .replace("lo = [0.0]", "lo = [-0.15]")
                                  .replace("hi = [1.0]", "hi = [0.0]") + "\n[time]"),
      "{scene}: block[1].sides: sides are for shape = 'frame' or 'surface'"),
+    ("layers-on-a-fluid-block", S("block.0.layers=3"), None,  # said "unknown key"
+     "{scene}: block[0].layers: layers are for shape = 'frame' walls (rows of dummy "
+     "particles around lo..hi); this block is a 'box' of fluid"),
     ("argument-type", ["--t-end", "abc"], None,
      "jaxsph run: argument --t-end: invalid float value: 'abc'"),
 ]
@@ -451,6 +454,16 @@ def test_constants_and_walls_that_ran_as_nonsense(capsys, case, sets, message):
     assert message in _one_error_line(capsys, rc)
 
 
+def test_sweep_values_beyond_the_scenes_dtype(tmp_path, capsys):
+    """A member's c0 of 1e39 was inf in the float32 run (a ZeroDivisionError in the dt
+    plan before the check); refused with the scene file's phrase, before any run."""
+    rc = main(["sweep", TG, "--set", "block.0.dx=0.1", "--param", "c0=10,1e39,3e39",
+               "--out", str(tmp_path / "never.h5")])
+    assert ("--param c0: 3e+39 is beyond float32 (largest 3.403e+38); set scene.dtype = "
+            "'float64'") in _one_error_line(capsys, rc)
+    assert not (tmp_path / "never.h5").exists()
+
+
 def test_outputs_refused_before_the_run(tmp_path, capsys):
     """--out "" wrote the default name; an .xdmf sidecar that cannot be written failed
     after the frames were (the .h5 left behind refused the next try); a missing file to
@@ -542,6 +555,29 @@ def test_a_simulation_refuses_inputs_that_do_not_fit(what, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         Simulation(cfg, state, params, t_frame=sc.t_frame, n_frames=sc.n_frames,
                    steps_per_frame=spf, log=lambda m: None).run()
+
+
+def test_a_rollout_refuses_a_state_that_does_not_fit():
+    """make_rollout (the pure, differentiable run) ran a 3D velocity in 2D, or a float32
+    state under a float64 Config, where a Simulation refuses both."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxsph import neighbours
+    from jaxsph.simulate import make_rollout
+    sc = _tg_small()
+    search = neighbours.make(sc.cfg, warn=False)
+    nbrs = search.allocate(sc.state.x)
+    roll = make_rollout(sc.cfg, search, sc.cfg.rebuild_every, checkpoint="none")
+    v3 = dataclasses.replace(sc.state, v=jnp.zeros((sc.n_particles, 3), jnp.float32))
+    with pytest.raises(ValueError, match=re.escape("State.v has shape (100, 3); expected "
+                                                   "(100, 2)")):
+        roll(v3, sc.params, nbrs)
+    cfg64 = sc.cfg.replace(dtype="float64")
+    roll64 = make_rollout(cfg64, neighbours.make(cfg64, warn=False), cfg64.rebuild_every)
+    with pytest.raises(ValueError, match="State.x is float32, but Config.dtype is 'float64'"):
+        roll64(sc.state, sc.params, nbrs)
 
 
 def test_params_refuse_a_gravity_of_another_dimension_and_integer_types():
