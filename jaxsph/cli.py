@@ -524,6 +524,10 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             what = "resuming" if resume else "running"
             log(f"jaxsph: {sc.name}: {what} {sc.n_particles} particles, {n_left} frames x "
                 f"{sc.steps_per_frame} steps, dt {sc.dt:.4g} -> {out}")
+            asked = sc.raw.get("sph", {}).get("rebuild_every", 0)
+            if isinstance(asked, int) and asked > sc.cfg.rebuild_every:
+                log(f"jaxsph: rebuild_every = {asked} is longer than a frame; the "
+                    f"neighbour list is checked every {sc.cfg.rebuild_every} steps")
             sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame,
                              n_frames=n_left, steps_per_frame=sc.steps_per_frame, log=log,
                              resume=resume, **_guard_options(sc, args))

@@ -16,10 +16,14 @@ TG = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
 def test_run_writes_the_documented_layout(tmp_path, capsys):
     out = tmp_path / "tg.h5"
     rc = main(["run", TG, "--out", str(out), "--t-end", "0.02",
-               "--set", "time.output_every=0.01", "--set", "block.0.dx=0.05"])
+               "--set", "time.output_every=0.01", "--set", "block.0.dx=0.05",
+               "--set", "sph.rebuild_every=1000"])
     assert rc == 0
     err = capsys.readouterr().err
     assert "steps/s" in err and "ETA" in err
+    # a rebuild interval longer than a frame is cut to the frame: said, not silent
+    assert "rebuild_every = 1000 is longer than a frame; the neighbour list is checked " \
+           "every" in err
     with h5py.File(out, "r") as f:
         assert f.attrs["dim"] == 2 and "jaxsph_version" in f.attrs
         assert "[sph]" in f.attrs["config"]
