@@ -4,6 +4,8 @@ round-off checks are meaningful; float32 paths are exercised by passing dtype
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import tempfile
 
 # LLVM's -O1 for XLA's CPU code (the default is -O3).  About half of this suite's time is
@@ -13,8 +15,33 @@ import tempfile
 # compiled in 5.4 and 6.3 s -> 4.9 and 4.9 s, and ran no slower).  IEEE semantics are the same at both
 # levels (no fast-math either way), so every tolerance holds as it is; users' runs keep
 # XLA's default.  An XLA_FLAGS already set is used as it is.
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true "
-                                   "--xla_backend_optimization_level=1")
+#
+# --xla_cpu_use_fusion_emitters=false: XLA's older elemental emitters for the fused loops,
+# which compile faster than the MLIR fusion emitters and run as fast here.  Measured
+# 12-24 (2-core machine, two workers, back to back): the guard, quick-validation, dam-break
+# and tile tests 150 against 179 s; the 2D dam break's chunk compiled in 1.29 and 1.41 s
+# against 1.81 and 1.95 s and ran its 2,800 steps in 7.3 and 7.9 s against 7.0 and 8.1 s.
+# XLA aborts on a flag it does not know, and a later jaxlib may drop this one with the old
+# emitters: a child process tries it first (once per run, about a second), and the run
+# goes on without it where the child fails.  The xdist workers inherit the result.
+_BASE_FLAGS = "--xla_cpu_multi_thread_eigen=true --xla_backend_optimization_level=1"
+_FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _xla_flags() -> str:
+    try:
+        child = subprocess.run(
+            [sys.executable, "-c", "import jax.numpy as jnp; jnp.zeros(2).block_until_ready()"],
+            env={**os.environ, "XLA_FLAGS": f"{_BASE_FLAGS} {_FAST_COMPILE}"},
+            capture_output=True, timeout=300)
+        ok = child.returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        ok = False
+    return f"{_BASE_FLAGS} {_FAST_COMPILE}" if ok else _BASE_FLAGS
+
+
+if "XLA_FLAGS" not in os.environ:
+    os.environ["XLA_FLAGS"] = _xla_flags()
 
 # One XLA compilation cache for this test run, shared by the xdist workers and every
 # subprocess they start (CLI runs, notebook kernels): many tests compile the same
