@@ -663,7 +663,12 @@ def _build(raw: dict, file: str) -> Scene:
     tt.finish()
     if out_every > t_end * (1 + 1e-12):
         out_every = t_end
-    n_frames = max(1, int(round(t_end / out_every)))
+    n_frames = t_end / out_every
+    if not n_frames <= MAX_FRAMES:  # each frame is a write and a trip to the host
+        raise tt.err("output_every", f"{out_every:g} gives {n_frames:.3g} frames to t_end = "
+                                     f"{t_end:g}, more than {MAX_FRAMES:,}: every frame is "
+                                     f"written to the output file; raise output_every")
+    n_frames = max(1, int(round(n_frames)))
     t_frame = t_end / n_frames
 
     out_t = _Table(raw.get("output", {}), "output", file)
@@ -1183,6 +1188,10 @@ EOS_KEYS_ALL = set().union(*EOS_KEYS.values())
 
 #: the most steps a run may take (its step counter is an int32)
 MAX_STEPS = 2**31 - 1
+
+#: frames a scene may write (t_end / output_every); more is a typo for a larger interval
+#: (output_every = 1e-9 gave 10 million frames, each one a write and a trip to the host)
+MAX_FRAMES = 1_000_000
 
 #: the coarsest position resolution (ulp at the domain's largest |coordinate|) a scene
 #: may have, as a fraction of its finest particle spacing

@@ -288,6 +288,9 @@ ROWS = [
                                  .replace("lo = [0.0]", "lo = [-0.15]")
                                  .replace("hi = [1.0]", "hi = [0.0]") + "\n[time]"),
      "{scene}: block[1].sides: sides are for shape = 'frame' or 'surface'"),
+    ("output-every-tiny", S("time.output_every=1e-9"), None,  # 10 million frames ran
+     "{scene}: time.output_every: 1e-09 gives 1e+07 frames to t_end = 0.01, more than "
+     "1,000,000: every frame is written to the output file; raise output_every"),
     ("layers-on-a-fluid-block", S("block.0.layers=3"), None,  # said "unknown key"
      "{scene}: block[0].layers: layers are for shape = 'frame' walls (rows of dummy "
      "particles around lo..hi); this block is a 'box' of fluid"),
