@@ -119,6 +119,23 @@ class Params:
             raise ValueError(f"gravity has shape (d,) = ({dim},) in {dim}D, got shape {g}")
         return cls(**{k: jnp.asarray(v, dtype) for k, v in defaults.items()})
 
+    def replace(self, **values) -> "Params":
+        """These constants with ``values`` changed, each cast to the dtype of the leaf it
+        replaces and of its shape.  ``dataclasses.replace(p, mu=0.04)`` stores a weakly
+        typed Python float (one more compilation of every program that takes it, and
+        float64 arithmetic under x64 in a float32 run)."""
+        unknown = set(values) - {f.name for f in fields(self)}
+        if unknown:
+            raise TypeError(f"unknown parameters {sorted(unknown)}; known: "
+                            f"{sorted(f.name for f in fields(self))}")
+        out = {}
+        for k, v in values.items():
+            old = getattr(self, k)
+            if np.shape(v) != np.shape(old):
+                raise ValueError(f"{k} has shape {np.shape(old)}, got shape {np.shape(v)}")
+            out[k] = jnp.asarray(v, old.dtype)
+        return dataclasses.replace(self, **out)
+
 
 def check_state(state: "State", cfg: "Config") -> None:
     """ValueError where ``state`` does not fit ``cfg`` (every per-particle field has N

@@ -594,6 +594,37 @@ def test_params_refuse_a_gravity_of_another_dimension_and_integer_types():
         Params.create(2, jnp.int32)  # dt and phi_factor became 0
 
 
+def test_params_replace_keeps_each_leafs_dtype_and_compiles_nothing_new():
+    """dataclasses.replace(p, mu=0.04) stored a weakly typed Python float: every program
+    taking the Params compiled once more.  Params.replace casts to the leaf's dtype and
+    refuses other shapes and unknown names."""
+    import logging
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxsph.state import Params
+    p = Params.create(2, jnp.float32, mu=0.01)
+    f = jax.jit(lambda q: q.mu * q.c0 + q.gravity[1])
+    f(p)
+    q = p.replace(mu=0.04, gravity=[0.0, -9.81])
+    assert q.mu.dtype == q.gravity.dtype == jnp.float32 and not q.mu.weak_type
+    seen = []
+    handler = logging.Handler()
+    handler.emit = lambda r: seen.append(r.getMessage())
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles():
+            assert float(f(q)) == pytest.approx(0.04 - 9.81, rel=1e-6)
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    assert not [m for m in seen if "Compiling" in m and "lambda" in m], seen
+    with pytest.raises(ValueError, match=r"gravity has shape \(2,\), got shape \(\)"):
+        p.replace(gravity=-9.81)
+    with pytest.raises(TypeError, match=r"unknown parameters \['visc'\]"):
+        p.replace(visc=1.0)
+
+
 def test_a_simulation_checkpoint_resumes_bit_for_bit():
     """checkpoint() had no 'step' (its docstring promised it): resume=checkpoint() failed
     with a KeyError."""
