@@ -3,8 +3,9 @@
 A field may be a number or a string such as ``"-cos(2*pi*x)*sin(2*pi*y)"``: an
 arithmetic expression in the coordinates ``x, y, z`` with the functions below.  The
 expression is parsed with :mod:`ast` and only numbers, those names, arithmetic
-(``+ - * / // % **``), comparisons, ``and``/``or``, ``a if cond else b`` and calls of the
-listed functions are accepted.
+(``+ - * / // % **``), comparisons, ``and``/``or``/``not``, ``a if cond else b`` and calls
+of the listed functions are accepted; conditions hold per particle (``a if x < 0.5 else b``
+is ``where(x < 0.5, a, b)``).
 """
 from __future__ import annotations
 
@@ -28,6 +29,47 @@ _NODES = (ast.Expression, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load,
 
 class ExpressionError(ValueError):
     pass
+
+
+def _call(name, *args):
+    return ast.Call(func=ast.Name(id=name, ctx=ast.Load()), args=list(args), keywords=[])
+
+
+class _Elementwise(ast.NodeTransformer):
+    """Python's ``a if c else b``, ``and``, ``or``, ``not`` and chained comparisons ask
+    one truth value of a whole array (NumPy refuses: 'the truth value of an array ... is
+    ambiguous'); per particle they are ``where``, ``logical_and``, ... ."""
+
+    def visit_IfExp(self, node):
+        self.generic_visit(node)
+        return _call("_where", node.test, node.body, node.orelse)
+
+    def visit_BoolOp(self, node):
+        self.generic_visit(node)
+        name = "_and" if isinstance(node.op, ast.And) else "_or"
+        out = node.values[0]
+        for v in node.values[1:]:
+            out = _call(name, out, v)
+        return out
+
+    def visit_UnaryOp(self, node):
+        self.generic_visit(node)
+        return _call("_not", node.operand) if isinstance(node.op, ast.Not) else node
+
+    def visit_Compare(self, node):  # 0 < x < 1 is (0 < x) and (x < 1)
+        self.generic_visit(node)
+        if len(node.ops) == 1:
+            return node
+        left, out = node.left, None
+        for op, right in zip(node.ops, node.comparators):
+            c = ast.Compare(left=left, ops=[op], comparators=[right])
+            out = c if out is None else _call("_and", out, c)
+            left = right
+        return out
+
+
+_ELEMENTWISE = {"_where": np.where, "_and": np.logical_and, "_or": np.logical_or,
+                "_not": np.logical_not}
 
 
 def evaluate(text: str, coords: dict) -> np.ndarray:
@@ -59,9 +101,11 @@ def evaluate(text: str, coords: dict) -> np.ndarray:
             except (OverflowError, TypeError):
                 raise ExpressionError(f"{node.value!r} is not a float in {text!r}") from None
     n = len(next(iter(coords.values())))
+    tree = ast.fix_missing_locations(_Elementwise().visit(tree))
     try:
         with np.errstate(all="ignore"):  # inf/nan are reported by the caller
-            val = eval(compile(tree, "<scene>", "eval"), {"__builtins__": {}}, names)  # noqa: S307
+            val = eval(compile(tree, "<scene>", "eval"), {"__builtins__": {}},  # noqa: S307
+                       {**names, **_ELEMENTWISE})
     except (ArithmeticError, TypeError, ValueError) as e:
         raise ExpressionError(f"cannot evaluate {text!r}: {e}") from None
     return np.broadcast_to(np.asarray(val, dtype=np.float64), (n,)).copy()

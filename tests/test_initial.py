@@ -180,3 +180,22 @@ def test_a_fits_gradient_through_the_initial_state_matches_central_differences(t
     held = problem.load(f)
     ad_held = float(jax.jit(jax.grad(lambda g: held.loss_fn({"gamma": g})[0]))(jnp.asarray(g0)))
     assert abs(ad_held - ad) > 0.1 * abs(ad), (ad, ad_held)
+
+
+@pytest.mark.parametrize("text,numpy", [
+    ("1.0 if x < 0.5 else 0.125", lambda x, y: np.where(x < 0.5, 1.0, 0.125)),
+    ("(x < 0.5) and (y < 0.5)", lambda x, y: (x < 0.5) & (y < 0.5)),
+    ("x < 0.25 or y > 0.75", lambda x, y: (x < 0.25) | (y > 0.75)),
+    ("not x < 0.5", lambda x, y: ~(x < 0.5)),
+    ("0.25 < x < 0.75", lambda x, y: (0.25 < x) & (x < 0.75)),
+    ("2.0 if 0.25 < x <= 0.75 and not y > 0.5 else -x",
+     lambda x, y: np.where((0.25 < x) & (x <= 0.75) & ~(y > 0.5), 2.0, -x)),
+])
+def test_conditions_in_initial_fields_hold_per_particle(text, numpy):
+    """The README's 'comparisons, and/or, a if cond else b': a condition on the
+    coordinates failed ('the truth value of an array ... is ambiguous'); each now holds
+    particle by particle, as NumPy's where / logical operators give it."""
+    tg = os.path.join(ROOT, "cases", "taylor_green_2d.toml")
+    sc = load(tg, ["block.0.dx=0.1", F64[0], f'block.0.velocity=["{text}", "0"]'])
+    x, y = np.asarray(sc.state.x).T
+    np.testing.assert_array_equal(np.asarray(sc.state.v)[:, 0], numpy(x, y).astype(float))
