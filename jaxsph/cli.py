@@ -19,6 +19,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -101,7 +102,7 @@ def _info(sc) -> str:
         *_wall_lines(sc, kinds),
         f"constants    {_constants(sc)}",
         *_initial_lines(sc),
-        f"time         t_end {sc.t_end:.6g}, {sc.n_frames} frames, {sc.steps_per_frame} steps per "
+        f"time         t_end {sc.t_end:.6g}, {_frames(sc.n_frames)}, {sc.steps_per_frame} steps per "
         f"frame, dt {sc.dt:.6g}",
         "dt limits    " + ", ".join(f"{k} {v:.6g}" for k, v in sc.limits.items()
                                     if math.isfinite(v)),
@@ -318,8 +319,8 @@ def _resume_frame_sets(path, sets) -> list:
     t_end (clipped to one frame of t_end) would move with a new --t-end, and dt with it,
     and the resume was refused as another scene."""
     import tomllib
-    if any(s.split("=", 1)[0].strip() == "time.output_every" for s in sets):
-        return []
+    given = [s.split("=", 1)[1] for s in sets if "=" in s
+             and s.split("=", 1)[0].strip() == "time.output_every"]
     try:
         import h5py
         with h5py.File(path, "r") as f:
@@ -328,7 +329,17 @@ def _resume_frame_sets(path, sets) -> list:
     except Exception:  # noqa: BLE001 -- _resume_plan reports an unreadable file
         return []
     frame = _file_frame(config)
-    return [] if frame is None else [f"time.output_every={frame!r}"]
+    if frame is None:
+        return []
+    if given:  # the first command's output_every, repeated: kept where it was clipped
+        try:
+            t_file, v = float(config["time"]["t_end"]), float(given[-1])
+        except (KeyError, TypeError, ValueError):
+            return []
+        one_frame = abs(frame - t_file) <= 1e-12 * t_file  # the first run's single frame
+        if not (one_frame and v >= t_file * (1 - 1e-12)):
+            return []
+    return [f"time.output_every={frame!r}"]
 
 
 def config_mismatch(file_config: str, scene_config: str) -> str | None:
@@ -400,6 +411,15 @@ def _resume_plan(sc, path):
     if mass.shape[0] != sc.n_particles:
         raise ValueError(f"the file holds {mass.shape[0]} particles, the scene "
                          f"{sc.n_particles}")
+    import math
+    import tomllib
+    frame = _file_frame(tomllib.loads(config))
+    if frame and abs(sc.t_frame - frame) > 1e-9 * frame:
+        k = sc.t_end / frame  # the frames must stay the file's: dt and steps with them
+        if abs(k - round(k)) > 1e-9 * max(1.0, k):
+            raise ValueError(f"t_end = {sc.t_end:.6g} is not a whole number of the file's "
+                             f"frames ({frame:.6g} each): give --t-end "
+                             f"{math.floor(k) * frame:.6g} or {math.ceil(k) * frame:.6g}")
     diff = config_mismatch(config, sc.toml())
     if diff:
         raise ValueError(f"the file was written for another scene: {diff}")
@@ -453,7 +473,10 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         except ValueError as e:
             return _err(f"{out}: cannot resume: {e}")
         if n_left <= 0:
-            log(f"jaxsph: {out} already holds all {sc.n_frames} frames; nothing to do")
+            done = ck["frames"] - 1
+            log(f"jaxsph: {out} already holds {_frames(done)} after the initial one, to t = "
+                f"{done * sc.t_frame:.6g} (t_end here {sc.t_end:.6g}); nothing to do: give a "
+                f"later --t-end to extend it")
             return 0
         resume = _resume_dict(ck)
         try:
@@ -515,14 +538,18 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         name = signal.Signals(signum).name
         where = (f" after step {last_frame[0]} (t = {last_frame[1]:.6g})"
                  if last_frame[0] is not None else "")
+        # the same --t-end and --set: without them a resume ran to the scene file's t_end
+        again = "".join([f" --t-end {args.t_end!r}" if args.t_end is not None else "",
+                         *(f" --set {shlex.quote(x)}" for x in args.set)])
         print(f"\njaxsph: stopped by {name}{where}; {_frames(writer.n_frames)} kept in {out} "
-              f"(continue with --resume {out})", file=sys.stderr, flush=True)
+              f"(continue with: jaxsph run {shlex.quote(args.scene)} --resume "
+              f"{shlex.quote(out)}{again})", file=sys.stderr, flush=True)
         return 128 + int(signum)
 
     with stop_requests() as stops:
         try:
             what = "resuming" if resume else "running"
-            log(f"jaxsph: {sc.name}: {what} {sc.n_particles} particles, {n_left} frames x "
+            log(f"jaxsph: {sc.name}: {what} {sc.n_particles} particles, {_frames(n_left)} x "
                 f"{sc.steps_per_frame} steps, dt {sc.dt:.4g} -> {out}")
             asked = sc.raw.get("sph", {}).get("rebuild_every", 0)
             if isinstance(asked, int) and asked > sc.cfg.rebuild_every:

@@ -1,6 +1,7 @@
 """Nothing lost: interrupted runs keep every completed frame, and ``--resume`` continues
 bitwise (float64, same machine) from the last frame."""
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -86,10 +87,12 @@ def test_interrupted_run_resumes_bitwise(tmp_path, monkeypatch, capsys, uninterr
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 130, err
     assert err[-1].startswith("jaxsph: stopped by SIGINT after step "), err
-    assert f"2 frames kept in {part} (continue with --resume {part})" in err[-1]
+    # the hint repeats --t-end and --set: "--resume part" alone ran to the scene's t_end
+    hint = err[-1].split(f"2 frames kept in {part} (continue with: ")[1].rstrip(")")
+    assert shlex.split(hint) == ["jaxsph", "run", scene, "--resume", part, *args], hint
     assert len(output.read(part)["time"]) == 2
     assert signal.getsignal(signal.SIGINT) is before, signal.getsignal(signal.SIGINT)
-    assert main(["run", scene, "--resume", part, "--quiet", *args]) == 0, capsys.readouterr()
+    assert main([*shlex.split(hint)[1:], "--quiet"]) == 0, capsys.readouterr()
     _assert_bitwise(_final(full), _final(part))
 
 
@@ -288,7 +291,8 @@ def test_signal_closes_the_file_with_every_frame(tmp_path, signum, status):
     assert nf >= 3
     assert line.startswith(f"jaxsph: stopped by {signal.Signals(signum).name} after step "
                            f"{d['step'][-1]} "), line
-    assert line.endswith(f"{nf} frames kept in {out} (continue with --resume {out})")
+    assert line.endswith(f"{nf} frames kept in {out} (continue with: jaxsph run "
+                         f"{tmp_path / 'wave.toml'} --resume {out})")
     assert np.all(np.isfinite(d["position"])) and d["position"].shape[0] == nf
     assert output.read_checkpoint(out)["step"] == d["step"][-1]
 
@@ -335,3 +339,28 @@ def test_a_second_signal_stops_a_long_frame_at_once(tmp_path):
     assert proc.returncode == 143 and "Traceback" not in err, err
     assert "jaxsph: stopped by SIGTERM" in err and "1 frame kept" in err, err
     assert len(output.read(out)["time"]) == 1  # the initial state, readable
+
+
+def test_resume_keeps_whole_frames_and_the_first_commands_output_every(tmp_path, capsys):
+    """User testing (12-24): a --t-end between frames was refused as 'another scene:
+    time.dt' (keys the user never set); the first command's --set time.output_every
+    repeated on resume was refused where it exceeded the first t_end (one frame); the
+    'nothing to do' line counted the scene's frames, not the file's."""
+    small = ["--set", "block.0.dx=0.1", "--quiet"]
+    a = str(tmp_path / "a.h5")
+    assert main(["run", TG, *small, "--set", "time.output_every=0.01", "--t-end", "0.02",
+                 "--out", a]) == 0
+    capsys.readouterr()
+    rc = main(["run", TG, *small, "--set", "time.output_every=0.01", "--resume", a,
+               "--t-end", "0.035"])
+    assert rc == 2 and ("cannot resume: t_end = 0.035 is not a whole number of the file's "
+                        "frames (0.01 each): give --t-end 0.03 or 0.04") in capsys.readouterr().err
+    assert main(["run", TG, "--set", "block.0.dx=0.1", "--resume", a, "--t-end", "0.02"]) == 0
+    assert ("already holds 2 frames after the initial one, to t = 0.02 (t_end here 0.02); "
+            "nothing to do") in capsys.readouterr().err
+    b = str(tmp_path / "b.h5")
+    once = [*small, "--set", "time.output_every=1"]  # above t_end: one frame of 0.01
+    assert main(["run", TG, *once, "--t-end", "0.01", "--out", b]) == 0
+    assert main(["run", TG, *once, "--resume", b, "--t-end", "0.03"]) == 0, \
+        capsys.readouterr().err
+    np.testing.assert_allclose(output.read(b)["time"], [0.0, 0.01, 0.02, 0.03], rtol=1e-9)
