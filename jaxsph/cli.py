@@ -206,7 +206,12 @@ def entry():
     stop signal: the frame still computing would otherwise hold the interpreter's exit
     until it is done (184 s for a 500,000-step frame).  A reader of stdout that goes away
     (``jaxsph info CASE | head``) ends the command quietly, with status 1, where Python
-    printed a BrokenPipeError traceback."""
+    printed a BrokenPipeError traceback.  Python warnings (the all-pairs list of a narrow
+    domain, jax-md's none in 1D) print as one ``jaxsph: warning:`` line, not with the
+    solver's source line under them."""
+    import warnings
+    warnings.formatwarning = lambda message, category, *rest, **kw: (
+        f"jaxsph: warning: {message}\n")
     try:
         code = main(exit_at_once=True)
         sys.stdout.flush()  # inside the try: a closed pipe fails here, not at exit

@@ -92,6 +92,20 @@ def test_a_reader_that_goes_away_ends_the_command_quietly():
         os.close(w)
     assert p.returncode == 1 and "Traceback" not in p.stderr and "Error" not in p.stderr, p.stderr
 
+def test_warnings_print_as_one_jaxsph_line(tmp_path):
+    """The all-pairs warning of a narrow domain printed as a Python RuntimeWarning with
+    the solver's source line under it (jaxsph/simulate.py:561: ... self.search = ...)."""
+    p = subprocess.run([sys.executable, "-m", "jaxsph.cli", "run", TG, "--set",
+                        "block.0.dx=0.1", "--t-end", "0.01", "--quiet", "--out",
+                        str(tmp_path / "w.h5")], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": ROOT}, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.splitlines() == [
+        "jaxsph: warning: the domain is narrower than 3 neighbour cut-offs (0.429) on some "
+        "axis, so the neighbour list is built from all pairs (time and memory ~ N^2 per "
+        "rebuild)"], p.stderr
+
+
 def test_ctrl_c_while_the_scene_loads_is_one_line_and_status_130(monkeypatch, capsys):
     """SIGINT before the run's own stop handling (loading, compiling: seconds for a large
     scene) printed JAX's KeyboardInterrupt traceback and died by the signal."""
