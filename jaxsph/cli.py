@@ -344,6 +344,9 @@ def _resume_frame_sets(path, sets) -> list:
         one_frame = abs(frame - t_file) <= 1e-12 * t_file  # the first run's single frame
         if not (one_frame and v >= t_file * (1 - 1e-12)):
             return []
+    stored = config.get("time", {}).get("output_every")
+    if isinstance(stored, float) and _same_dt(stored, frame):
+        frame = stored  # 0.05, not t_end / n_frames = 0.049999999999999996 in the new config
     return [f"time.output_every={frame!r}"]
 
 

@@ -364,3 +364,11 @@ def test_resume_keeps_whole_frames_and_the_first_commands_output_every(tmp_path,
     assert main(["run", TG, *once, "--resume", b, "--t-end", "0.03"]) == 0, \
         capsys.readouterr().err
     np.testing.assert_allclose(output.read(b)["time"], [0.0, 0.01, 0.02, 0.03], rtol=1e-9)
+
+    # the file's output_every stays as written: 0.07 / 5 frames is 0.014000000000000002
+    c = str(tmp_path / "c.h5")
+    assert main(["run", TG, *small, "--set", "time.output_every=0.014", "--t-end", "0.07",
+                 "--out", c]) == 0
+    assert main(["run", TG, *small, "--resume", c, "--t-end", "0.084"]) == 0
+    with h5py.File(c, "r") as f:
+        assert "output_every = 0.014\n" in f.attrs["config"], f.attrs["config"]
