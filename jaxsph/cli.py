@@ -419,7 +419,6 @@ def _resume_plan(sc, path):
     if mass.shape[0] != sc.n_particles:
         raise ValueError(f"the file holds {mass.shape[0]} particles, the scene "
                          f"{sc.n_particles}")
-    import math
     import tomllib
     frame = _file_frame(tomllib.loads(config))
     if frame and abs(sc.t_frame - frame) > 1e-9 * frame:

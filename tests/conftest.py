@@ -17,7 +17,8 @@ import tempfile
 # XLA's default.  An XLA_FLAGS already set is used as it is.
 #
 # --xla_cpu_use_fusion_emitters=false: XLA's older elemental emitters for the fused loops,
-# which compile faster than the MLIR fusion emitters and run as fast here.  Measured
+# which compile faster than the MLIR fusion emitters; they run slower at size (a
+# 10,000-particle Taylor-Green run 1.5x), which the tests' small runs barely feel.  Measured
 # 12-24 (2-core machine, two workers, back to back): the guard, quick-validation, dam-break
 # and tile tests 150 against 179 s; the 2D dam break's chunk compiled in 1.29 and 1.41 s
 # against 1.81 and 1.95 s and ran its 2,800 steps in 7.3 and 7.9 s against 7.0 and 8.1 s.
