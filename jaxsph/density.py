@@ -16,25 +16,54 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
   the previous densities: a uniform density never changes however the particles move, so
   a rarefaction keeps rho = 1 (Sod: L1(rho) 0.18 against 0.004) and the tank collapses.
 * ``continuity``:           d rho_i/dt = sum_j m_j v_ij . grad_i W_ij   (Monaghan 1992, 2.10)
-* ``density_diffusion`` (delta-SPH; Molteni & Colagrossi 2009, Comput. Phys. Commun.
-  180, eq. 8), added to the continuity equation, delta = ``Params.delta`` (0.1):
+* ``density_diffusion`` (delta-SPH), added to the continuity equation, delta =
+  ``Params.delta`` (0.1), in one of two forms (``Config.diffusion_form``):
 
-      d rho_i/dt += 2 delta h c0 sum_j (rho_j - rho_i) x_ji . grad_i W_ij / r_ij^2 V_j
-                  = 2 delta h c0 sum_j (rho_i - rho_j) F_ij m_j / rho_j.
+  - ``'molteni'`` (the default; Molteni & Colagrossi 2009, Comput. Phys. Commun. 180,
+    eq. 8):
 
-  It damps the high-frequency pressure noise of weakly-compressible SPH.  Without the
-  correction of Antuono et al. 2012 it also diffuses a hydrostatic density gradient, so
-  it is meant for flows without gravity.
+        d rho_i/dt += 2 delta h c0 sum_j (rho_j - rho_i) x_ji . grad_i W_ij / r_ij^2 V_j
+                    = 2 delta h c0 sum_j (rho_i - rho_j) F_ij m_j / rho_j.
+
+    It damps the particle-scale pressure noise of weakly-compressible SPH, and with it
+    the odd-even pattern a still tank's pressure keeps row by row without it (the
+    discrete pressure gradient does not see it: measured in the 2D and 3D tanks, rows
+    alternately 0.5% to 1.5% off).  Under gravity it also diffuses the hydrostatic
+    density gradient: the particles at the free surface and the floor, where the
+    gradient's support is cut, gain density, and the column settles lower.
+  - ``'fourtakas'`` (Fourtakas, Dominguez, Vacondio & Rogers 2019,
+    Comput. Fluids 190, 346; DualSPHysics' density diffusion term 3, 'Fourtakas full',
+    which keeps the wall particles' pairs): the hydrostatic part rho^H_ji of
+    rho_j - rho_i is taken out,
+
+        d rho_i/dt += 2 delta h c0 sum_j (rho_j - rho_i - rho^H_ji) x_ji . grad_i W_ij
+                      / r_ij^2 V_j,
+        rho^H_ji = rho(p(rho0) + rho0 g . x_ji) - rho0,
+
+    with rho(p) the EOS's inverse: for Tait rho0 [(1 + rho0 g . x_ji / B)^(1/gamma) - 1],
+    for the linear EOS rho0 g . x_ji / c0^2.  (DualSPHysics writes it for gravity along
+    -z: rho0 g . x_ji = rho0 |g| (z_i - z_j).)  ``g`` is ``Params.gravity``
+    and x_ji = x_j - x_i (the minimum image; for a ghost image, the position of its
+    source, whose density it carries).  In a still tank's initial state the rate is
+    then 1% of Molteni's, the Tait EOS's curvature (``tests/test_walls.py``); without
+    gravity the two forms are the same term, and the correction is not compiled.
+
+  Measured, the two forms run alike: the 2D still tank to 3 s, row pressures within
+  0.1% of each other (the two rows nearest the floor, every 0.25 s); the low-viscosity dam break at a/10 to T* = 8
+  (``cases/dam_break_2d_low_viscosity.toml``), E/E0 at most 1.0021 with either, 0.520
+  (Molteni) and 0.509 (Fourtakas) at the end, the largest |rho/rho0 - 1| 0.054 and
+  0.082, both at the impact on the far wall.  So Molteni's stays the default.
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
 
+from . import eos as eos_models
 from .smoothing import own_kernel
 from .terms import Contribution
 
 __all__ = ["kernel_sum", "summation", "normalised_summation", "continuity", "diffusion",
-           "SUMMATIONS",
+           "hydrostatic_difference", "DIFFUSION_FORMS", "SUMMATIONS",
            "solve_h_and_density"]
 
 
@@ -66,9 +95,28 @@ def continuity(ctx) -> Contribution:
     return Contribution(rho=ctx.j("m") * ctx.F * ctx.vr)
 
 
+def hydrostatic_difference(ctx):
+    """rho^H_ji = rho(p(rho0) + rho0 g . x_ji) - rho0 per pair (Fourtakas et al. 2019)."""
+    g = ctx.params.gravity
+    gx = -sum(g[k] * d for k, d in enumerate(ctx.pairs.dx))  # g . x_ji, x_ji = -x_ij
+    if ctx.image:  # an image carries its source's density: take the source's position
+        gx = gx - ctx.j("g_image_shift")
+    model = eos_models.get(ctx.cfg.eos)
+    rho0 = ctx.params.rho0
+    p0 = model.pressure(rho0, None, ctx.params)
+    return model.density(p0 + rho0 * gx, None, ctx.params) - rho0
+
+
 def diffusion(ctx) -> Contribution:
     coef = 2.0 * ctx.params.delta * ctx.h_mean * ctx.params.c0
-    return Contribution(rho=coef * (ctx.i("rho") - ctx.j("rho")) * ctx.F * ctx.j("vol"))
+    d_rho = ctx.i("rho") - ctx.j("rho")  # rho_i - rho_j
+    if ctx.cfg.diffusion_form == "fourtakas" and "gravity" in ctx.cfg.effects:
+        d_rho = d_rho + hydrostatic_difference(ctx)  # -(rho_j - rho_i - rho^H_ji)
+    return Contribution(rho=coef * d_rho * ctx.F * ctx.j("vol"))
+
+
+#: the forms of :func:`diffusion` (``Config.diffusion_form``)
+DIFFUSION_FORMS = ("fourtakas", "molteni")
 
 
 def solve_h_and_density(pairs, kern, m, h0, params, cfg):

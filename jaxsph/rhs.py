@@ -121,6 +121,8 @@ CHOICES = {
     "neighbour_format": ("sparse", "dense"),
     "layout": ("soa", "aos"),
     "dtype": ("float32", "float64"),
+    "diffusion_form": density.DIFFUSION_FORMS,
+    "shifting": tuple(shifting.FORMS),
 }
 
 
@@ -276,21 +278,23 @@ def make_rhs(cfg: Config, remat: bool = False):
             c = eos.sound_speed(rho, state.u, params)
         common = dict(cfg=cfg, params=params, state=state, rho=rho, p=p, c=c, h=h,
                       v_visc=v_visc)
-        p_images = None
+        image_fields = [None] * len(mirrors)
         if mirrors and "gravity" in cfg.effects:
-            # hydrostatic image pressure: p_j' = p_j + rho_j g . (x_j' - x_j), per
-            # particle and image, once (not per tile)
-            p_images = [p + rho * sum(params.gravity[k] * (xg[:, k] - state.x[:, k])
-                                      for k in range(cfg.dim)) for xg, _ in mirrors]
+            # g . (x_j' - x_j) per particle and image, once (not per tile): the
+            # hydrostatic image pressure p_j' = p_j + rho_j g . (x_j' - x_j), and the
+            # image's shift for the density diffusion's hydrostatic part
+            for gi, (xg, _) in enumerate(mirrors):
+                shift = sum(params.gravity[k] * (xg[:, k] - state.x[:, k])
+                            for k in range(cfg.dim))
+                image_fields[gi] = {"p": p + rho * shift, "g_image_shift": shift}
 
         def forces(g):
             """The terms' rates at a tile's rows, and its max mu_ij."""
             passes = [(Context(pairs=g["pairs"], W=g["W"], F=g["F"], F_i=g["F_i"],
                                F_j=g["F_j"], omega=g["omega"], **common), terms)]
             for pg, wg, fg, vg, gi in g["ghosts"]:
-                jf = None if p_images is None else {"p": p_images[gi]}
                 passes.append((Context(pairs=pg, W=wg, F=fg, v_j=vg, image=True,
-                                       j_fields=jf, **common), image_terms))
+                                       j_fields=image_fields[gi], **common), image_terms))
             own_m = g["pairs"].own(m)
             dv = [jnp.zeros_like(own_m) for _ in range(cfg.dim)]
             drho = du = accel = shift = None

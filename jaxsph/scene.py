@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from . import _toml
+from .density import DIFFUSION_FORMS
 from .eos import EOS, WEAKLY_COMPRESSIBLE, sound_speed_rule
 from .eos import domain_error as eos_domain_error
 from .expr import ExpressionError, evaluate
@@ -469,6 +470,7 @@ def _build(raw: dict, file: str) -> Scene:
     sh = _effect_table(eff, "shifting", file)
     shift_form = "lind"
     dd = _effect_table(eff, "density_diffusion", file)
+    diffusion_form = "molteni"
     eff.finish()
 
     # ---- particles
@@ -552,6 +554,7 @@ def _build(raw: dict, file: str) -> Scene:
                              f"does not have (use 'tait' or 'linear')", file=file,
                              key="effects.density_diffusion")
         prm["delta"] = dd.get("delta", float, 0.1, positive=True)
+        diffusion_form = dd.get("form", str, "molteni", choices=DIFFUSION_FORMS)
         dd.finish()
     h0 = h_factor * dx_ref
     h_max = h_max_factor * h0
@@ -702,7 +705,8 @@ def _build(raw: dict, file: str) -> Scene:
                     symm, grad_h, energy_form, integrator, skin_h * h_max, rebuild, nformat,
                     layout, newton, h_factor, prm, t_end, t_frame, n_frames, dt_given, cfl,
                     allow, output, ghosts, powers, shift_form)
-    scene.cfg = scene.cfg.replace(density_range=density_range, tile_slots=tile_slots)
+    scene.cfg = scene.cfg.replace(density_range=density_range, tile_slots=tile_slots,
+                                  diffusion_form=diffusion_form)
     scene.max_neighbour_growth = growth
     return scene
 

@@ -491,8 +491,9 @@ def test_ctrl_c_while_jax_loads_is_one_line_and_status_130():
     import time
     code = "import sys; sys.argv = ['jaxsph', 'info', sys.argv[1]]; " \
            "from jaxsph._entry import entry; entry()"
-    for delay in (0.3, 0.8):
-        p = subprocess.Popen([sys.executable, "-c", code, TG], stdout=subprocess.PIPE,
+    # the console script's entry, and ``python -m jaxsph`` (jaxsph/__main__.py)
+    for delay, cmd in ((0.3, ["-c", code]), (0.8, ["-c", code]), (0.5, ["-m", "jaxsph", "info"])):
+        p = subprocess.Popen([sys.executable, *cmd, TG], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True, cwd=ROOT,
                              env={**os.environ, "PYTHONPATH": ROOT})
         time.sleep(delay)
@@ -523,6 +524,7 @@ def _tg_small():
     ("dt", "params.dt = 0.00444444455 differs from t_frame / steps_per_frame"),
     ("spf", "steps_per_frame = 7 is not a multiple of cfg.rebuild_every = 5"),
     ("density", "Config.density = 'sph'; choose one of continuity"),
+    ("diffusion_form", "Config.diffusion_form = 'antuono'; choose one of fourtakas, molteni"),
     ("continuity", "Config.density = 'continuity' integrates d rho/dt: add 'continuity'"),
     ("lo_list", "Config.lo must be a tuple"),
     ("hi_below_lo", "Config.hi (-1.0, -1.0) must be above Config.lo"),
@@ -545,6 +547,8 @@ def test_a_simulation_refuses_inputs_that_do_not_fit(what, message):
         cfg, spf = cfg.replace(rebuild_every=5), 7
     elif what == "density":
         cfg = cfg.replace(density="sph")
+    elif what == "diffusion_form":
+        cfg = cfg.replace(diffusion_form="antuono")
     elif what == "continuity":
         cfg = cfg.replace(effects=tuple(e for e in cfg.effects if e != "continuity"))
     elif what == "lo_list":

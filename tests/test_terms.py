@@ -82,6 +82,18 @@ def _loops(state, prm, cfg):
                 dv[i] += m[j] * 2 * mu_d * (xij @ gradW) / (rho[i] * rho[j] * (r * r + 0.01 * h * h)) * vij
             if "continuity" in cfg.effects:
                 drho[i] += m[j] * vij @ gradW
+            if "density_diffusion" in cfg.effects:
+                # 2 delta h c0 sum_j (rho_j - rho_i - rho^H_ji) x_ji . grad_i W / r^2 V_j
+                # (Molteni & Colagrossi 2009; rho^H_ji of Fourtakas et al. 2019, Tait)
+                rho_h = 0.0
+                if cfg.diffusion_form == "fourtakas" and "gravity" in cfg.effects:
+                    rho0, g = float(prm.rho0), np.asarray(prm.gravity)
+                    B = float(prm.c0) ** 2 * rho0 / float(prm.gamma)
+                    rho_h = rho0 * ((1 + rho0 * g @ (x[j] - x[i]) / B)
+                                    ** (1 / float(prm.gamma)) - 1)
+                drho[i] += (2 * float(prm.delta) * h * float(prm.c0)
+                            * (rho[j] - rho[i] - rho_h) * (-xij @ gradW) / r**2
+                            * m[j] / rho[j])
             if "energy" in cfg.effects:  # the pressure form's own work (Liu & Liu 2003)
                 if cfg.pressure_gradient == "over_rho_squared":
                     own, both = p[i] / rho[i]**2, p[i] / rho[i]**2 + p[j] / rho[j]**2
@@ -104,6 +116,12 @@ CASES = [
                                            "gravity"), density="continuity", eos="tait"),
     dict(kernel="bell", effects=("continuity", "pressure", "physical_viscosity"),
          density="continuity", eos="tait"),
+    dict(kernel="cubic_spline", effects=("continuity", "pressure", "gravity",
+                                         "density_diffusion"), density="continuity",
+         eos="tait", diffusion_form="fourtakas", c0=30.0),
+    dict(kernel="cubic_spline", effects=("continuity", "pressure", "gravity",
+                                         "density_diffusion"), density="continuity",
+         eos="tait", diffusion_form="molteni", c0=30.0),
     dict(kernel="gaussian", effects=("pressure", "artificial_viscosity", "energy"),
          density="summation", eos="gamma_law"),
     dict(kernel="quadratic", effects=("pressure", "artificial_viscosity", "energy"),
@@ -129,12 +147,16 @@ CASES = [
 @pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(
     [c["kernel"], c["density"], c.get("symmetrisation", "const"), *c["effects"],
      *([c["pressure_gradient"]] if "pressure_gradient" in c else []),
-     *([c["energy_form"]] if "energy_form" in c else [])]))
+     *([c["energy_form"]] if "energy_form" in c else []),
+     *([c["diffusion_form"]] if "diffusion_form" in c else [])]))
 def test_rates_match_loops(case, fmt):
+    # c0 = 30 where g . x_ji is in the formula: it keeps 1 + rho0 g . x_ji / B > 0
+    case = dict(case)
+    c0 = case.pop("c0", 3.0)
     energy = case["eos"] == "gamma_law"
     state = random_cloud(n=14, energy=energy)
     cfg = cfg_for(h=H, neighbour_format=fmt, **case)
-    prm = Params.create(2, jnp.float64, h_factor=1.3, c0=3.0, rho0=1.0,
+    prm = Params.create(2, jnp.float64, h_factor=1.3, c0=c0, rho0=1.0,
                         gamma=1.4 if energy else 7.0, alpha=0.8, beta=1.5, mu=0.05,
                         gravity=[0.0, -9.81])
     rates, aux = make_rhs(cfg)(state, prm, neighbour_idx(state, cfg))

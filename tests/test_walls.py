@@ -1,5 +1,6 @@
 """Wall treatments against their defining formulas and against explicit references."""
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -66,6 +67,77 @@ def test_adami_pressure_is_exact_for_a_hydrostatic_field():
     # rho_f (Tait) differs from rho0 by O(p/(7B)) = 3e-4: agreement to that order
     np.testing.assert_allclose(np.asarray(aux.p)[len(xf):][sel],
                                rho0 * g * (H - xw[sel, 1]), rtol=5e-4)
+
+
+_TANK = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "cases",
+                     "hydrostatic_tank_2d.toml")
+_GHOST_TANK_WALLS = """
+[[ghost]]
+side = "left"
+at = 0.0
+[[ghost]]
+side = "right"
+at = 0.1
+[[ghost]]
+side = "bottom"
+at = 0.0
+
+"""
+
+
+def _diffusion_rates(text, sets):
+    """d rho/dt of the density diffusion alone, per fluid particle, for each form (the
+    rates with the term less those without it)."""
+    out = {}
+    for form in (None, "molteni", "fourtakas"):
+        extra = (["effects.density_diffusion=false"] if form is None
+                 else [f"effects.density_diffusion.form={form}"])
+        sc = loads(text, overrides=sets + extra + ["scene.dtype=float64"])
+        rates, _ = _rhs(sc.state, sc.cfg, sc.params)
+        out[form] = np.asarray(rates.drho)[np.asarray(sc.state.kind) == 0]
+    return out["molteni"] - out[None], out["fourtakas"] - out[None]
+
+
+@pytest.mark.parametrize("walls_kind", ["adami", "ghost"])
+def test_density_diffusion_leaves_a_still_tank_alone(walls_kind):
+    """The hydrostatic tank's initial state (p = rho0 g (H - y), Tait), with Adami dummy
+    walls or ghost planes.  Molteni's density diffusion moves its density at once: max
+    |d rho/dt| / rho0 is 0.12 /s (the cut supports at the free surface and the walls
+    see the hydrostatic gradient).  Fourtakas' form takes the hydrostatic part out, and
+    what remains is the Tait EOS's curvature, which the pairwise rho^H_ji =
+    rho(p0 + rho0 g . x_ji) - rho0 does not follow: of order p / B = gamma g (H - y) /
+    c0^2, so it falls as 1/c0^2.  Measured, max |D_fourtakas| / max |D_molteni|: Adami
+    walls 0.011 at c0 = 10 sqrt(g H) and 1.1e-4 at 100 sqrt(g H); ghosts 0.058 and
+    5.8e-4 (an image carries its source's density, so its hydrostatic part is taken at
+    the source's position: at the image's it stays at 1.0 at either c0)."""
+    text = open(_TANK).read().replace("[effects]",
+                                      "[effects]\ndensity_diffusion = { delta = 0.1 }")
+    if walls_kind == "ghost":
+        i, j = text.index('[[block]]\nname = "tank"'), text.index("[time]")
+        text = text[:i] + _GHOST_TANK_WALLS + text[j:]
+    ratios = []
+    for factor in (10.0, 100.0):
+        d_m, d_f = _diffusion_rates(text, [f"eos.c0.factor={factor}"])
+        ratios.append(np.abs(d_f).max() / np.abs(d_m).max())
+        if factor == 10.0:
+            assert np.abs(d_m).max() / 1000.0 > 0.05  # Molteni's: a real rate
+    bound = 0.015 if walls_kind == "adami" else 0.07
+    assert ratios[0] < bound
+    # the remainder is the EOS's curvature: 100 times smaller at 10 times c0
+    assert ratios[1] == pytest.approx(ratios[0] / 100.0, rel=0.05)
+
+
+def test_density_diffusion_forms_agree_without_gravity():
+    """Without gravity rho^H_ji = 0: both forms are Molteni's term, and the Fourtakas
+    correction is not compiled."""
+    text = open(_TANK).read().replace("[effects]",
+                                      "[effects]\ndensity_diffusion = { delta = 0.1 }")
+    text = text.replace("gravity = [0.0, -9.81]\n", "").replace(
+        'c0 = { rule = "depth", factor = 10.0 }', "c0 = 9.9").replace(  # 10 sqrt(g H)
+        'hydrostatic = { surface = 0.1, g = 9.81 }', 'density = "1000 * (1 + 0.05 * x * y)"')
+    d_m, d_f = _diffusion_rates(text, [])
+    assert np.abs(d_m).max() / 1000.0 > 0.01  # a density field the term diffuses
+    np.testing.assert_array_equal(d_f, d_m)
 
 
 def test_adami_velocity_is_twice_the_wall_velocity_minus_the_shepard_mean():
