@@ -98,7 +98,7 @@ def _info(sc) -> str:
         f"{'cell list' if c.dim > 1 and neighbours.uses_cell_list(c) else 'all pairs'}",
         f"density      {c.density}; pressure gradient {c.pressure_gradient}; EOS {c.eos}; "
         f"integrator {c.integrator}",
-        f"terms        {', '.join(c.effects)}",
+        f"terms        {', '.join(_term_names(c))}",
         *_wall_lines(sc, kinds),
         f"constants    {_constants(sc)}",
         *_initial_lines(sc),
@@ -108,6 +108,17 @@ def _info(sc) -> str:
                                     if math.isfinite(v)),
     ]
     return "\n".join(lines)
+
+
+#: terms that come in forms, and the Config field that picks one
+_TERM_FORMS = {"energy": "energy_form", "shifting": "shifting",
+               "density_diffusion": "diffusion_form"}
+
+
+def _term_names(cfg):
+    """The compiled terms, each with its form where it has several: 'energy (symmetric)'."""
+    return [f"{e} ({getattr(cfg, _TERM_FORMS[e])})" if e in _TERM_FORMS else e
+            for e in cfg.effects]
 
 
 def _wall_lines(sc, kinds) -> list:

@@ -63,6 +63,19 @@ def test_unreadable_toml_names_the_line(tmp_path):
     assert "line 3" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("sets,term", [
+    ([], "density_diffusion (molteni)"),
+    (["effects.density_diffusion.form=fourtakas"], "density_diffusion (fourtakas)")])
+def test_info_names_the_form_of_a_term_that_has_several(capsys, sets, term):
+    """The terms line listed 'density_diffusion' (and 'energy', 'shifting') without the
+    form the step compiles."""
+    case = os.path.join(ROOT, "cases", "dam_break_2d_low_viscosity.toml")
+    assert main(["info", case, *[a for s in sets for a in ("--set", s)]]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("terms"))
+    assert line == ("terms        continuity, pressure, artificial_viscosity, gravity, "
+                    + term)
+
+
 def test_info_lists_terms_and_limits(capsys):
     assert main(["info", TG]) == 0
     out = capsys.readouterr().out
