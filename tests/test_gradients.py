@@ -59,3 +59,62 @@ def test_grad_matches_central_differences(name, rollout_loss):
     at = lambda a: dataclasses.replace(prm, **{name: jnp.asarray(a, v0.dtype)})  # noqa: E731
     fd = (f(at(v0 + eps)) - f(at(v0 - eps))) / (2 * eps)
     assert float(g) == pytest.approx(float(fd), rel=2e-5, abs=1e-12 * abs(float(val)))
+
+
+@pytest.fixture(scope="module")
+def tank_rollout():
+    """The hydrostatic tank (coarse: 10 x 10 fluid particles, Adami walls) with
+    Fourtakas' density diffusion, 40 steps (rebuilds included), float64; loss: a fixed
+    random linear functional of the final fluid state.  alpha = 0 (the term compiled,
+    inactive): with the case's alpha = 0.1, pairs of the randomly moving fluid cross
+    the Pi_ij switch within +-eps, and the rho0 difference converged to the exact AD
+    value only as eps shrank (rel. error 7.7e-4, 7.3e-5, 3.4e-9 at eps 1e-5, 1e-6, 1e-7;
+    either diffusion form); at alpha = 0, 9e-10 at 1e-5."""
+    import os
+
+    from jaxsph.scene import load
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        "cases", "hydrostatic_tank_2d.toml")
+    sc = load(path, ["block.0.dx=0.01", "block.1.dx=0.01", 'scene.dtype="float64"',
+                     "effects.density_diffusion.form=fourtakas", "sph.rebuild_every=5"])
+    cfg, st, prm = sc.cfg, sc.state, sc.params
+    # a small random velocity: at rest the Pi_ij switch sits at v_ij . x_ij = 0
+    rng = np.random.default_rng(3)
+    fluid = np.asarray(st.kind) == 0
+    v = np.where(fluid[:, None], 1e-2 * rng.standard_normal(st.v.shape), 0.0)
+    st = dataclasses.replace(st, v=jnp.asarray(v))
+    prm = dataclasses.replace(prm, alpha=jnp.zeros_like(prm.alpha))
+    search = neighbours.make(cfg, warn=False)
+    nbrs = search.allocate(st.x)
+    roll = simulate.make_rollout(cfg, search, 40, checkpoint="nested")
+    w = [jnp.asarray(rng.standard_normal(a.shape) * (fluid if a.ndim == 1 else fluid[:, None]))
+         for a in (st.x, st.v, st.rho)]
+
+    def loss(p):
+        carry, flags = roll(st, p, nbrs)
+        s = carry.state
+        return (jnp.sum(w[0] * s.x) + jnp.sum(w[1] * s.v) + 1e-3 * jnp.sum(w[2] * s.rho),
+                flags)
+
+    (val, flags), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(prm)
+    return prm, jax.jit(lambda p: loss(p)[0]), (val, flags, grads)
+
+
+@pytest.mark.parametrize("name", ["delta", "c0", "rho0", "gravity"])
+def test_grad_through_the_hydrostatic_density_diffusion_matches_central_differences(
+        name, tank_rollout):
+    """d L / d delta, c0, rho0 and g_y through Fourtakas' rho^H_ji = rho(p(rho0) +
+    rho0 g . x_ji) - rho0 (it reads all of them) and the rest of the tank's step."""
+    prm, f, (val, flags, grads) = tank_rollout
+    assert int(flags) == 0
+    g, v0 = getattr(grads, name), getattr(prm, name)
+    if name == "gravity":  # its y component
+        g, basis = g[1], jnp.asarray([0.0, 1.0])
+        eps = 1e-6 * abs(float(v0[1]))
+        at = lambda d: dataclasses.replace(prm, gravity=v0 + d * basis)  # noqa: E731
+        fd = (f(at(eps)) - f(at(-eps))) / (2 * eps)
+    else:
+        eps = 1e-6 * float(v0)
+        at = lambda a: dataclasses.replace(prm, **{name: jnp.asarray(a, v0.dtype)})  # noqa: E731
+        fd = (f(at(v0 + eps)) - f(at(v0 - eps))) / (2 * eps)
+    assert float(g) == pytest.approx(float(fd), rel=1e-5, abs=1e-12 * abs(float(val)))
