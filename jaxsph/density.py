@@ -52,7 +52,8 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
   0.1% of each other (the two rows nearest the floor, every 0.25 s); the low-viscosity dam break at a/10 to T* = 8
   (``cases/dam_break_2d_low_viscosity.toml``), E/E0 at most 1.0021 with either, 0.520
   (Molteni) and 0.509 (Fourtakas) at the end, the largest |rho/rho0 - 1| 0.054 and
-  0.082, both at the impact on the far wall.  So Molteni's stays the default.
+  0.082, both at the impact on the far wall, in the same wall time (11.6 s each for
+  the 7,320 steps, one process after the other).  So Molteni's stays the default.
 """
 from __future__ import annotations
 
