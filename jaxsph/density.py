@@ -29,8 +29,8 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
     the odd-even pattern a still tank's pressure keeps row by row without it (the
     discrete pressure gradient does not see it: measured in the 2D and 3D tanks, rows
     alternately 0.5% to 1.5% off).  Under gravity it also diffuses the hydrostatic
-    density gradient: the particles at the free surface and the floor, where the
-    gradient's support is cut, gain density, and the column settles lower.
+    density gradient where a support is cut: in the still tank's exact initial state
+    it moves the density at once, by up to 0.12 rho0 per second.
   - ``'fourtakas'`` (Fourtakas, Dominguez, Vacondio & Rogers 2019,
     Comput. Fluids 190, 346; DualSPHysics' density diffusion term 3, 'Fourtakas full',
     which keeps the wall particles' pairs): the hydrostatic part rho^H_ji of
@@ -48,12 +48,13 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
     then 1% of Molteni's, the Tait EOS's curvature (``tests/test_walls.py``); without
     gravity the two forms are the same term, and the correction is not compiled.
 
-  Measured, the two forms run alike: the 2D still tank to 3 s, row pressures within
-  0.1% of each other (the two rows nearest the floor, every 0.25 s); the low-viscosity dam break at a/10 to T* = 8
-  (``cases/dam_break_2d_low_viscosity.toml``), E/E0 at most 1.0021 with either, 0.520
-  (Molteni) and 0.509 (Fourtakas) at the end, the largest |rho/rho0 - 1| 0.054 and
-  0.082, both at the impact on the far wall, in the same wall time (11.6 s each for
-  the 7,320 steps, one process after the other).  So Molteni's stays the default.
+  Measured, the two forms run alike: the 2D still tank to 3 s, the pressure of the
+  two rows nearest the floor within 0.1% of each other every 0.25 s; the low-viscosity
+  dam break at a/10 to T* = 8 (``cases/dam_break_2d_low_viscosity.toml``), E/E0 at
+  most 1.0021 with either, 0.520 (Molteni) and 0.509 (Fourtakas) at the end, the
+  largest |rho/rho0 - 1| 0.054 and 0.082, both at the impact on the far wall, in the
+  same wall time (11.6 s each for the 7,320 steps, one process after the other).  So
+  Molteni's stays the default.
 """
 from __future__ import annotations
 
