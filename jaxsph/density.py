@@ -19,8 +19,7 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
 * ``density_diffusion`` (delta-SPH), added to the continuity equation, delta =
   ``Params.delta`` (0.1), in one of two forms (``Config.diffusion_form``):
 
-  - ``'molteni'`` (the default; Molteni & Colagrossi 2009, Comput. Phys. Commun. 180,
-    eq. 8):
+  - ``'molteni'`` (Molteni & Colagrossi 2009, Comput. Phys. Commun. 180, eq. 8):
 
         d rho_i/dt += 2 delta h c0 sum_j (rho_j - rho_i) x_ji . grad_i W_ij / r_ij^2 V_j
                     = 2 delta h c0 sum_j (rho_i - rho_j) F_ij m_j / rho_j.
@@ -31,7 +30,7 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
     alternately 0.5% to 1.5% off).  Under gravity it also diffuses the hydrostatic
     density gradient where a support is cut: in the still tank's exact initial state
     it moves the density at once, by up to 0.12 rho0 per second.
-  - ``'fourtakas'`` (Fourtakas, Dominguez, Vacondio & Rogers 2019,
+  - ``'fourtakas'`` (the default; Fourtakas, Dominguez, Vacondio & Rogers 2019,
     Comput. Fluids 190, 346; DualSPHysics' density diffusion term 3, 'Fourtakas full',
     which keeps the wall particles' pairs): the hydrostatic part rho^H_ji of
     rho_j - rho_i is taken out,
@@ -48,13 +47,19 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
     then 1% of Molteni's, the Tait EOS's curvature (``tests/test_walls.py``); without
     gravity the two forms are the same term, and the correction is not compiled.
 
-  Measured, the two forms run alike: the 2D still tank to 3 s, the pressure of the
-  two rows nearest the floor within 0.1% of each other every 0.25 s; the low-viscosity
-  dam break at a/10 to T* = 8 (``cases/dam_break_2d_low_viscosity.toml``), E/E0 at
-  most 1.0021 with either, 0.520 (Molteni) and 0.509 (Fourtakas) at the end, the
-  largest |rho/rho0 - 1| 0.054 and 0.082, both at the impact on the far wall, in the
-  same wall time (11.6 s each for the 7,320 steps, one process after the other).  So
-  Molteni's stays the default.
+  Measured, still tanks at t = 1 s (the case files, Adami walls; rows from the floor,
+  p - rho0 g (H - z) per row): Molteni's term lifts the free surface's row by 0.15 dx
+  (2D: z = 19.65 dx for 19.5; 3D: 9.66 dx for 9.5) and holds it at +32 Pa (2D) and
+  +67 Pa (3D), and the 3D column carries +8 Pa (under the surface) to +16 Pa (the
+  floor, +1.8%).  Fourtakas' leaves the row where it was (19.49, 9.49 dx; +2.9 and
+  +5.9 Pa) and the 3D column at +3 to +11.7 Pa (+1.3% at the floor); below the
+  surface rows the 2D tank is -0.1% to -1.1% off with either.  Without diffusion nothing lifts,
+  and the rows alternate (3D: +22, +4, +14, +4 Pa from the floor).  The low-viscosity
+  dam break at a/10 to T* = 8 (``cases/dam_break_2d_low_viscosity.toml``) runs alike
+  with either: E/E0 at most 1.0021, 0.509 (Fourtakas) and 0.520 (Molteni) at the end,
+  the largest |rho/rho0 - 1| 0.082 and 0.054, both at the impact on the far wall, in the
+  same wall time (11.6 s each for the 7,320 steps); at the file's a/20, 0.661 and 0.668
+  at the end, the largest |rho/rho0 - 1| 0.058 and 0.091.
 """
 from __future__ import annotations
 

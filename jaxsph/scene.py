@@ -470,7 +470,7 @@ def _build(raw: dict, file: str) -> Scene:
     sh = _effect_table(eff, "shifting", file)
     shift_form = "lind"
     dd = _effect_table(eff, "density_diffusion", file)
-    diffusion_form = "molteni"
+    diffusion_form = "fourtakas"
     eff.finish()
 
     # ---- particles
@@ -554,7 +554,7 @@ def _build(raw: dict, file: str) -> Scene:
                              f"does not have (use 'tait' or 'linear')", file=file,
                              key="effects.density_diffusion")
         prm["delta"] = dd.get("delta", float, 0.1, positive=True)
-        diffusion_form = dd.get("form", str, "molteni", choices=DIFFUSION_FORMS)
+        diffusion_form = dd.get("form", str, "fourtakas", choices=DIFFUSION_FORMS)
         dd.finish()
     h0 = h_factor * dx_ref
     h_max = h_max_factor * h0

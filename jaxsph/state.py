@@ -248,9 +248,9 @@ class Config:
       no_go: axis-aligned boxes ((lo...), (hi...)) no fluid particle may enter (walls).
       repulsion_powers: (p1, p2) of the repulsive wall force.
       shifting: the particle-shifting form, 'lind' or 'sun' (:mod:`jaxsph.shifting`).
-      diffusion_form: the delta-SPH density diffusion's form, 'molteni' (the plain
-        one) or 'fourtakas' (the hydrostatic part taken out where gravity acts); see
-        :mod:`jaxsph.density`.
+      diffusion_form: the delta-SPH density diffusion's form, 'fourtakas' (the
+        hydrostatic part taken out where gravity acts) or 'molteni' (the plain one);
+        see :mod:`jaxsph.density`.
       density_range: (rho_min, rho_max) a fluid particle's density must stay within
         (a guard flag, see :mod:`jaxsph.simulate`); () for no bound beyond rho > 0.
       tile_slots: pair slots per tile of rows of a dense list (:mod:`jaxsph.tiles`):
@@ -289,7 +289,7 @@ class Config:
     no_go: tuple = ()
     repulsion_powers: tuple = (12, 4)
     shifting: str = "lind"
-    diffusion_form: str = "molteni"
+    diffusion_form: str = "fourtakas"
     density_range: tuple = ()
     cells_lo: tuple = ()
     cells_hi: tuple = ()

@@ -64,8 +64,8 @@ def test_unreadable_toml_names_the_line(tmp_path):
 
 
 @pytest.mark.parametrize("sets,term", [
-    ([], "density_diffusion (molteni)"),
-    (["effects.density_diffusion.form=fourtakas"], "density_diffusion (fourtakas)")])
+    ([], "density_diffusion (fourtakas)"),
+    (["effects.density_diffusion.form=molteni"], "density_diffusion (molteni)")])
 def test_info_names_the_form_of_a_term_that_has_several(capsys, sets, term):
     """The terms line listed 'density_diffusion' (and 'energy', 'shifting') without the
     form the step compiles."""

@@ -98,10 +98,11 @@ def test_dam_break_to_t8_quick():
 
 
 def test_low_viscosity_dam_break_quick():
-    """alpha = 0.01 with delta-SPH density diffusion, a/10, to T* = 8 (7,320 steps).
-    Measured: E/E0 at most 1.0021, 0.525 at T* = 8 (half the loss of alpha = 0.1), max
-    |rho/rho0 - 1| 0.054, max |v| 1.13 of Ritter's front speed (the thinner jets of
-    the less viscous flow)."""
+    """alpha = 0.01 with delta-SPH density diffusion (Fourtakas' form), a/10, to T* = 8
+    (7,320 steps).  Measured: E/E0 at most 1.0021, 0.509 at T* = 8 (alpha = 0.1: 0.254),
+    max |rho/rho0 - 1| 0.082 (the impact on the far wall), max |v| 1.12 of Ritter's front
+    speed (the thinner jets of the less viscous flow).  With Molteni's form: 1.0021,
+    0.520, 0.054, 1.13."""
     sc, sim, frames = run_case(LOW, QUICK, check_dt=True)
     _check(sc, sim, frames)
 
@@ -133,8 +134,9 @@ def test_dam_break_to_t8():
 
 @pytest.mark.slow
 def test_low_viscosity_dam_break():
-    """a/20, alpha = 0.01 with delta-SPH, 14,518 steps.  Measured: E/E0 at most 1.0023,
-    0.668 at T* = 8 (half the loss of alpha = 0.1), max |rho/rho0 - 1| 0.091 (the
-    impact), max |v| 1.36 of Ritter's front speed."""
+    """a/20, alpha = 0.01 with delta-SPH (Fourtakas' form), 14,518 steps (32 s).
+    Measured: E/E0 at most 1.0023, 0.661 at T* = 8 (half the loss of alpha = 0.1), max
+    |rho/rho0 - 1| 0.058 (the impact), max |v| 1.33 of Ritter's front speed.  With
+    Molteni's form: 1.0023, 0.668, 0.091, 1.36."""
     sc, sim, frames = run_case(LOW, check_dt=True)
     _check(sc, sim, frames)
