@@ -339,7 +339,10 @@ def tank_scene(wall, t_end, gap=1.0):
     return loads(new, file=f"hydrostatic_tank[{wall}, gap {gap} dx]", t_end=t_end)
 
 
-def _tank_metrics(frames):
+def _tank_metrics(frames, c0):
+    """(mean bottom-row p over the second half / the Tait column's p there - 1, max |v| /
+    sqrt(g H)); the column in balance (:func:`jaxsph.exact.hydrostatic_pressure_tait`)
+    is 0.49% above rho0 g (H - y) at the floor at c0 = 10 sqrt(g H)."""
     H, g, rho0 = 0.1, 9.81, 1000.0
     late = frames[len(frames) // 2:]
     pb, vn = [], []
@@ -348,7 +351,8 @@ def _tank_metrics(frames):
         bot = f & (s["x"][:, 1] < 0.005)
         pb.append(aux["p"][bot].mean())
         vn.append(np.max(np.linalg.norm(s["v"][f], axis=1)) / np.sqrt(g * H))
-    return np.mean(pb) / (rho0 * g * (H - 0.0025)) - 1.0, max(vn)
+    ref = exact.hydrostatic_pressure_tait(0.0025, H, rho0, g, c0, 7.0)
+    return np.mean(pb) / ref - 1.0, max(vn)
 
 
 def _min_wall_distance(frames):
@@ -368,9 +372,9 @@ def hydrostatic(quick, out):
     frames, wall, err = run(sc)
     if err:
         return [row("hydrostatic", sc.n_particles, "run", err, "-", False, wall)]
-    e, vn = _tank_metrics(frames)
+    e, vn = _tank_metrics(frames, float(sc.params.c0))
     gap = _min_wall_distance(frames) / 0.005
-    rows = [row("hydrostatic", sc.n_particles, "bottom p / rho0 g H - 1 (2nd half)", abs(e),
+    rows = [row("hydrostatic", sc.n_particles, "bottom p / Tait column's - 1 (2nd half)", abs(e),
                 0.01, abs(e) <= 0.01, wall),
             row("hydrostatic", sc.n_particles, "max |v| / sqrt(g H) (2nd half)", vn, None,
                 None, wall),
@@ -384,7 +388,8 @@ def hydrostatic(quick, out):
         f = s["kind"] == 0
         fig, ax = plt.subplots(figsize=(4, 3.4))
         ys = np.linspace(0, 0.1, 50)
-        ax.plot(exact.hydrostatic_pressure(ys, 0.1, 1000.0, 9.81), ys, "k-", label="rho0 g (H-y)")
+        ax.plot(exact.hydrostatic_pressure_tait(ys, 0.1, 1000.0, 9.81, float(sc.params.c0), 7.0),
+                ys, "k-", label="Tait column in balance")
         ax.plot(aux["p"][f], s["x"][f, 1], ".", ms=2, label=f"SPH, t = {t:.2f} s")
         ax.set_xlabel("p [Pa]")
         ax.set_ylabel("y [m]")
@@ -404,7 +409,7 @@ def boundaries(quick, out):
             rows.append(row(f"boundary:{wall}", sc.n_particles, "run", err.split(";")[0],
                             None, None, wall_s))
             continue
-        e, vn = _tank_metrics(frames)
+        e, vn = _tank_metrics(frames, float(sc.params.c0))
         rows.append(row(f"boundary:{wall}", sc.n_particles, "bottom p error", e, None, None,
                         wall_s, f"max|v|/sqrt(gH) {vn:.2e}"))
         bars.append((wall, e, vn))

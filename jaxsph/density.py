@@ -44,7 +44,7 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
     -z: rho0 g . x_ji = rho0 |g| (z_i - z_j).)  ``g`` is ``Params.gravity``
     and x_ji = x_j - x_i (the minimum image; for a ghost image, the position of its
     source, whose density it carries).  In a still tank's initial state the rate is
-    then 1% of Molteni's, the Tait EOS's curvature (``tests/test_walls.py``); without
+    then 0.1% of Molteni's (ghost planes: 5%; ``tests/test_walls.py``); without
     gravity the two forms are the same term, and the correction is not compiled.
 
   Measured, still tanks at t = 1 s (the case files, Adami walls; rows from the floor,

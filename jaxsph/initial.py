@@ -3,8 +3,8 @@
 A scene file fixes some of its initial state through the constants, not only through
 its blocks' numbers:
 
-* a hydrostatic block (Tait): rho = rho0 (1 + gamma p / (rho0 c0^2))^(1/gamma) with
-  p = rho0 g (surface - y), and the mass m = rho dx^d follows;
+* a hydrostatic block (Tait): rho = rho0 [1 + (gamma - 1) g (surface - y) / c0^2]^(1/(gamma-1)),
+  the column in balance (dp/dy = -rho g), and the mass m = rho dx^d follows;
 * a gamma-law block given its pressure: u = p / ((gamma - 1) rho);
 * variable smoothing: h = h_factor (m / rho)^(1/d).
 
@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .exact.flows import _log_power
 from .state import Config, Params, State
 
 __all__ = ["Recipe", "recipe", "initial_state", "depends", "reads"]
@@ -95,8 +96,8 @@ def _fields(r: Recipe, prm: Params, cfg: Config):
     st = r.state
     own = lambda a, leaf: jnp.where(jnp.isnan(a), leaf, a)  # noqa: E731
     rho0, c0, gam = own(r.rho0, prm.rho0), own(r.c0, prm.c0), own(r.gamma, prm.gamma)
-    pz = rho0 * r.g * r.depth
-    rho_h = rho0 * (1.0 + gam * pz / (rho0 * c0**2)) ** (1.0 / gam)
+    # dp/dy = -rho g with the Tait EOS (jaxsph.exact.hydrostatic_density_tait)
+    rho_h = rho0 * jnp.exp(_log_power(gam - 1.0, r.g * r.depth / c0**2, jnp))
     rho = jnp.where(r.hydro > 0, rho_h, st.rho)
     m = jnp.where(r.hydro > 0, rho * r.vol, st.m)
     u = st.u

@@ -1127,8 +1127,10 @@ def _hydrostatic_gravity(g, gravity, dim, i, file):
 
 
 def _hydrostatic(b, i, eos_name, prm, file):
-    """rho of a block in hydrostatic balance: the EOS inverted for p = rho0 g (surface - y)
-    (Tait; rho0, c0 and gamma default to the scene's [eos])."""
+    """rho of a block in hydrostatic balance, dp/dy = -rho g with the Tait EOS:
+    rho0 [1 + (gamma - 1) g (surface - y) / c0^2]^(1/(gamma - 1))
+    (:func:`jaxsph.exact.hydrostatic_density_tait`; rho0, c0 and gamma default to the
+    scene's [eos])."""
     if eos_name != "tait":
         raise SceneError("a hydrostatic block needs the Tait EOS", file=file,
                          key=f"block[{i}].hydrostatic")
@@ -1136,8 +1138,8 @@ def _hydrostatic(b, i, eos_name, prm, file):
     rho0 = prm["rho0"] if rho0 is None else rho0
     c0 = prm["c0"] if c0 is None else c0
     gam = prm["gamma"] if gam is None else gam
-    pz = rho0 * g * np.maximum(surface - b.x[:, -1], 0.0)
-    b.rho = rho0 * (1.0 + gam * pz / (rho0 * c0**2)) ** (1.0 / gam)
+    from .exact import hydrostatic_density_tait
+    b.rho = hydrostatic_density_tait(b.x[:, -1], surface, rho0, g, c0, gam)
 
 
 def _ghosts(raw, dim, lo, hi, periodic, file):

@@ -5,7 +5,9 @@ import pytest
 
 from jaxsph.exact import (
     couette_velocity,
+    hydrostatic_density_tait,
     hydrostatic_pressure,
+    hydrostatic_pressure_tait,
     poiseuille_velocity,
     sample,
     star_state,
@@ -270,6 +272,30 @@ def test_hydrostatic_pressure():
     p = hydrostatic_pressure(y, H, rho0, g)
     assert p[-1] == 0.0 and p[0] == pytest.approx(rho0 * g * H, rel=1e-14)
     np.testing.assert_allclose(np.diff(p) / np.diff(y), -rho0 * g, rtol=1e-10)
+
+
+def test_tait_column_is_in_balance():
+    """dp/dy = -rho(y) g (central differences of the closed form, to 1e-9), p and rho
+    are related by the Tait EOS, p = 0 and rho = rho0 at the surface, and the profile
+    tends to rho0 g (H - y) as c0 grows: 0.49% above it at the floor at c0 = 10 sqrt(g H),
+    0.0049% at 1000 sqrt(g H)."""
+    H, rho0, g, gam = 0.1, 1000.0, 9.81, 7.0
+    c0 = 10.0 * np.sqrt(g * H)
+    y = np.linspace(0.0, H, 41)
+    p = hydrostatic_pressure_tait(y, H, rho0, g, c0, gam)
+    rho = hydrostatic_density_tait(y, H, rho0, g, c0, gam)
+    e = 1e-4 * H  # truncation (e / H)^2 ~ 1e-8 of the curvature term; round-off 1e-12
+    dp = (hydrostatic_pressure_tait(y[1:-1] + e, H, rho0, g, c0, gam)
+          - hydrostatic_pressure_tait(y[1:-1] - e, H, rho0, g, c0, gam)) / (2 * e)
+    np.testing.assert_allclose(dp, -rho[1:-1] * g, rtol=1e-9)
+    B = c0**2 * rho0 / gam
+    np.testing.assert_allclose(p, B * ((rho / rho0) ** gam - 1.0), rtol=1e-12, atol=1e-9)
+    assert p[-1] == 0.0 and rho[-1] == rho0
+    lin = hydrostatic_pressure(0.0, H, rho0, g)
+    assert hydrostatic_pressure_tait(0.0, H, rho0, g, c0, gam) / lin - 1 == pytest.approx(
+        g * H / (2 * c0**2), rel=0.02)  # 0.0049: the second-order term
+    assert hydrostatic_pressure_tait(0.0, H, rho0, g, 100 * c0, gam) / lin - 1 == \
+        pytest.approx(g * H / (2 * (100 * c0) ** 2), rel=1e-3)
 
 
 # --------------------------------------------------------------------------- #

@@ -13,7 +13,8 @@ issue's targets, not fitted to the results:
   at t = 0.0225, 0.045, 0.1125, 0.225 s.
 * Taylor-Green: u_max within 1% up to t = 0.1 without regularisation; within 5% at
   t = 1 with shifting.
-* Hydrostatic tank: bottom pressure within 1% (second half of a 0.5 s run); the fluid
+* Hydrostatic tank: bottom pressure within 1% of the Tait column in balance (second
+  half of a 0.5 s run; 0.02% measured, 1 s, the full validation); the fluid
   no closer than 0.8 dx to the wall particles in any frame.
 * Dam break 2D: mean |Z - Z_MM| <= 0.15 over T in [0.5, 3] with the front ahead
   (measured 0.082; gravity 10% too strong gives 0.20), and <= 0.08 after the best time

@@ -100,16 +100,16 @@ def _diffusion_rates(text, sets):
 
 @pytest.mark.parametrize("walls_kind", ["adami", "ghost"])
 def test_density_diffusion_leaves_a_still_tank_alone(walls_kind):
-    """The hydrostatic tank's initial state (p = rho0 g (H - y), Tait), with Adami dummy
-    walls or ghost planes.  Molteni's density diffusion moves its density at once: max
-    |d rho/dt| / rho0 is 0.12 /s (the cut supports at the free surface and the walls
-    see the hydrostatic gradient).  Fourtakas' form takes the hydrostatic part out, and
-    what remains is the Tait EOS's curvature, which the pairwise rho^H_ji =
-    rho(p0 + rho0 g . x_ji) - rho0 does not follow: of order p / B = gamma g (H - y) /
-    c0^2, so it falls as 1/c0^2.  Measured, max |D_fourtakas| / max |D_molteni|: Adami
-    walls 0.011 at c0 = 10 sqrt(g H) and 1.1e-4 at 100 sqrt(g H); ghosts 0.058 and
-    5.8e-4 (an image carries its source's density, so its hydrostatic part is taken at
-    the source's position: at the image's it stays at 1.0 at either c0)."""
+    """The hydrostatic tank's initial state (the Tait column in balance, dp/dy = -rho g),
+    with Adami dummy walls or ghost planes.  Molteni's density diffusion moves its
+    density at once: max |d rho/dt| / rho0 is 0.12 /s (the cut supports at the free
+    surface and the walls see the hydrostatic gradient).  Fourtakas' form takes the
+    hydrostatic part out; rho^H_ji = rho(p0 + rho0 g . x_ji) - rho0 weighs the pair's
+    pressure difference with rho0 where the column's own density is up to g H / c0^2
+    higher, so what remains falls as 1/c0^2.  Measured, max |D_fourtakas| /
+    max |D_molteni|: Adami walls 1.0e-3 at c0 = 10 sqrt(g H) and 9.7e-6 at 100 sqrt(g H);
+    ghosts 0.049 and 4.9e-4 (an image carries its source's density, so its hydrostatic
+    part is taken at the source's position: at the image's the ratio stays at 1.0)."""
     text = open(_TANK).read().replace("[effects]",
                                       "[effects]\ndensity_diffusion = { delta = 0.1 }")
     if walls_kind == "ghost":
@@ -121,10 +121,10 @@ def test_density_diffusion_leaves_a_still_tank_alone(walls_kind):
         ratios.append(np.abs(d_f).max() / np.abs(d_m).max())
         if factor == 10.0:
             assert np.abs(d_m).max() / 1000.0 > 0.05  # Molteni's: a real rate
-    bound = 0.015 if walls_kind == "adami" else 0.07
+    bound = 2e-3 if walls_kind == "adami" else 0.07
     assert ratios[0] < bound
-    # the remainder is the EOS's curvature: 100 times smaller at 10 times c0
-    assert ratios[1] == pytest.approx(ratios[0] / 100.0, rel=0.05)
+    # the remainder is of order g H / c0^2: about 100 times smaller at 10 times c0
+    assert ratios[1] < ratios[0] / 90.0
 
 
 def test_density_diffusion_forms_agree_without_gravity():

@@ -9,7 +9,9 @@
 
 from .flows import (
     couette_velocity,
+    hydrostatic_density_tait,
     hydrostatic_pressure,
+    hydrostatic_pressure_tait,
     poiseuille_velocity,
     taylor_green_kinetic_energy_ratio,
     taylor_green_pressure,
@@ -30,4 +32,6 @@ __all__ = [
     "poiseuille_velocity",
     "couette_velocity",
     "hydrostatic_pressure",
+    "hydrostatic_pressure_tait",
+    "hydrostatic_density_tait",
 ]

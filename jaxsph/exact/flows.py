@@ -164,3 +164,43 @@ def hydrostatic_pressure(y, H, rho0, g):
     reference.
     """
     return rho0 * g * (H - np.asarray(y, dtype=np.float64))
+
+
+def hydrostatic_density_tait(y, H, rho0, g, c0, gamma):
+    r"""Density of a still Tait liquid column, free surface at ``y = H``, in exact balance.
+
+    dp/dy = -rho g with p = B [(rho/rho0)^gamma - 1], B = c0^2 rho0 / gamma, gives
+    dp/drho = c0^2 (rho/rho0)^(gamma-1), so rho^(gamma-2) drho/dy = -rho0^(gamma-1) g / c0^2
+    and, with rho = rho0 at the surface,
+
+    .. math::  \rho(y) = \rho_0 \left[1 + (\gamma - 1)\, g\, (H - y) / c_0^2\right]^{1/(\gamma-1)}.
+
+    ``g > 0`` acts along -y.  Setting p = rho0 g (H - y) in the EOS instead (the linear
+    profile of :func:`hydrostatic_pressure`) gives the same density to
+    (g (H - y) / c0^2)^2 / 2: 5e-5 at the floor of a tank with c0 = 10 sqrt(g H).
+    """
+    d = np.maximum(H - np.asarray(y, dtype=np.float64), 0.0)
+    return rho0 * np.exp(_log_power(gamma - 1.0, g * d / c0**2, np))
+
+
+def _log_power(e, x, xp):
+    """log((1 + e x)^(1/e)) = log1p(e x) / e, and x at e = 0 (gamma = 1: rho0 exp(x));
+    ``xp``: numpy or jax.numpy (the traced initial state differentiates through it)."""
+    small = xp.abs(e) < 1e-6
+    e_safe = xp.where(small, 1.0, e)
+    return xp.where(small, x, xp.log1p(e_safe * x) / e_safe)
+
+
+def hydrostatic_pressure_tait(y, H, rho0, g, c0, gamma):
+    r"""Pressure of the column of :func:`hydrostatic_density_tait`:
+
+    .. math::  p(y) = B \left(\left[1 + (\gamma - 1)\, g\, (H - y) / c_0^2\right]^{\gamma/(\gamma-1)}
+               - 1\right) = \rho_0 g (H - y) \left(1 + \frac{g (H - y)}{2 c_0^2} + \dots\right).
+
+    The weakly compressible column weighs more than rho0 g (H - y): at c0 = 10 sqrt(g H)
+    its floor's pressure is 0.5% above the linear profile (the density, 1% above rho0
+    there, is what the pressure holds up).
+    """
+    B = c0**2 * rho0 / gamma
+    rho = hydrostatic_density_tait(y, H, rho0, g, c0, gamma)
+    return B * ((rho / rho0) ** gamma - 1.0)
