@@ -368,6 +368,18 @@ def make_chunk(cfg: Config, search, n_blocks: int, *, checkpoint: str = "none",
     return chunk
 
 
+def _apart(value, *bounds) -> str:
+    """``value`` with 5 significant digits, or as many more (up to 12) as it takes not to
+    print as one of ``bounds``: a density of 1010.0003 outside [990, 1010] read
+    'rho = 1010'."""
+    value = float(value)
+    for digits in range(5, 13):
+        text = f"{value:.{digits}g}"
+        if all(float(text) != float(b) for b in bounds):
+            return text
+    return repr(value)
+
+
 def _nested_scan(body, init, n: int):
     """``lax.scan(body, init, length=n)`` as an outer scan over n // g remat'ed groups of
     g = round(sqrt(n)) steps, then the n % g remaining ones."""
@@ -980,7 +992,8 @@ class Simulation:
                  "u < 0": lambda i: f"u = {u[i]:.5g} < 0",
                  "h >= h_max": lambda i: (f"h = {h[i]:.5g} >= h_max {self.cfg.h_max:.5g}: "
                                           f"raise sph.h_max_factor"),
-                 "density range": lambda i: f"rho = {rho[i]:.5g}, range [{lo:.5g}, {hi:.5g}]"}
+                 "density range": lambda i: (f"rho = {_apart(rho[i], lo, hi)}, "
+                                             f"range [{lo:.5g}, {hi:.5g}]")}
         return [", ".join(value[k](i) if k in value else k for k, m in masks.items() if m[i])
                 for i in idx]
 

@@ -61,6 +61,8 @@ def test_density_range_stops_the_run():
     msg = str(err)
     assert f"#{err.particles[0]} at [" in msg and "range [990, 1010])" in msg
     rho = float(msg.split("(rho = ")[1].split(",")[0])
+    # as printed: with the hydrostatic column in balance (12-24) the first density out
+    # of range was 1010.0003, which five digits printed as 'rho = 1010'
     assert rho < 990.0 or rho > 1010.0
 
 
