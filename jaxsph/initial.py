@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .exact.flows import _log_power
+from .exact.flows import tait_column_density
 from .state import Config, Params, State
 
 __all__ = ["Recipe", "recipe", "initial_state", "depends", "reads"]
@@ -97,7 +97,7 @@ def _fields(r: Recipe, prm: Params, cfg: Config):
     own = lambda a, leaf: jnp.where(jnp.isnan(a), leaf, a)  # noqa: E731
     rho0, c0, gam = own(r.rho0, prm.rho0), own(r.c0, prm.c0), own(r.gamma, prm.gamma)
     # dp/dy = -rho g with the Tait EOS (jaxsph.exact.hydrostatic_density_tait)
-    rho_h = rho0 * jnp.exp(_log_power(gam - 1.0, r.g * r.depth / c0**2, jnp))
+    rho_h = tait_column_density(r.depth, rho0, r.g, c0, gam, jnp)
     rho = jnp.where(r.hydro > 0, rho_h, st.rho)
     m = jnp.where(r.hydro > 0, rho * r.vol, st.m)
     u = st.u

@@ -180,15 +180,18 @@ def hydrostatic_density_tait(y, H, rho0, g, c0, gamma):
     (g (H - y) / c0^2)^2 / 2: 5e-5 at the floor of a tank with c0 = 10 sqrt(g H).
     """
     d = np.maximum(H - np.asarray(y, dtype=np.float64), 0.0)
-    return rho0 * np.exp(_log_power(gamma - 1.0, g * d / c0**2, np))
+    return tait_column_density(d, rho0, g, c0, gamma)
 
 
-def _log_power(e, x, xp):
-    """log((1 + e x)^(1/e)) = log1p(e x) / e, and x at e = 0 (gamma = 1: rho0 exp(x));
-    ``xp``: numpy or jax.numpy (the traced initial state differentiates through it)."""
+def tait_column_density(depth, rho0, g, c0, gamma, xp=np):
+    """rho0 [1 + (gamma - 1) g depth / c0^2]^(1/(gamma - 1)) at ``depth`` below the
+    surface, as exp(log1p(e x) / e) with e = gamma - 1, x = g depth / c0^2 (rho0 exp(x)
+    at gamma = 1).  ``xp``: numpy, or jax.numpy for the traced initial state
+    (:mod:`jaxsph.initial`), which differentiates through it."""
+    e, x = gamma - 1.0, g * depth / c0**2
     small = xp.abs(e) < 1e-6
     e_safe = xp.where(small, 1.0, e)
-    return xp.where(small, x, xp.log1p(e_safe * x) / e_safe)
+    return rho0 * xp.exp(xp.where(small, x, xp.log1p(e_safe * x) / e_safe))
 
 
 def hydrostatic_pressure_tait(y, H, rho0, g, c0, gamma):
