@@ -57,9 +57,13 @@ Symbols: ``m_j`` mass, ``W_ij`` symmetrised kernel, ``v_ij = v_i - v_j``,
   and the rows alternate (3D: +22, +4, +14, +4 Pa from the floor).  The low-viscosity
   dam break at a/10 to T* = 8 (``cases/dam_break_2d_low_viscosity.toml``) runs alike
   with either: E/E0 at most 1.0021, 0.509 (Fourtakas) and 0.520 (Molteni) at the end,
-  the largest |rho/rho0 - 1| 0.082 and 0.054, both at the impact on the far wall, in the
-  same wall time (11.6 s each for the 7,320 steps); at the file's a/20, 0.661 and 0.668
-  at the end, the largest |rho/rho0 - 1| 0.058 and 0.091.
+  the largest |rho/rho0 - 1| 0.082 and 0.054, both at the impact on the far wall; at
+  the file's a/20, 0.661 and 0.668 at the end, the largest |rho/rho0 - 1| 0.058 and
+  0.091.  Cost: one right-hand side of the a/20 dam break (1,838 particles, fastest of
+  200, the two forms alternating in one process) took 1.29x and 1.39x as long with
+  Fourtakas' form in two runs: the EOS inverse, a power per pair.  The rho0 g . x_ji / c0^2
+  of the linear EOS alone cost 1.08x and 1.28x (noise).  A whole a/10 run of 7,320 steps
+  took 11.6 s with either, in separate processes.
 """
 from __future__ import annotations
 
