@@ -131,7 +131,8 @@ def _wall_lines(sc, kinds) -> list:
     out = []
     for k, m in enumerate(models):
         what = (f"{m.type}" if m.type == "repulsive" else
-                f"{m.type}, pressure {m.pressure}, velocity {m.velocity}")
+                f"{m.type}, pressure {m.pressure}, velocity {m.velocity}"
+                + (f", volume {m.volume}" if m.pressure == "adami" else ""))
         out.append(f"{m.name or 'wall'!r} {what}, {kinds.get(k + 1, 0)} particles")
     for g in c.ghosts:
         v = f", moving {list(g.velocity)}" if any(g.velocity) else ""

@@ -29,6 +29,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import walls
 from .state import FLUID, Config
 
 __all__ = ["Carry", "Integrator", "INTEGRATORS", "get"]
@@ -67,11 +68,17 @@ def _shifted(x, r):
 
 
 def _fix_walls(new, old, cfg):
-    """Non-fluid particles keep their position and their prescribed velocity."""
+    """Non-fluid particles keep their position and their prescribed velocity; walls
+    that keep their cell's volume keep their density rho_w^0, its reference
+    (:func:`jaxsph.walls.wall_masses`; a summation density would replace it)."""
     if not cfg.has_walls:
         return new
     moving = (old.kind == FLUID)[:, None]
-    return replace(new, x=jnp.where(moving, new.x, old.x), v=jnp.where(moving, new.v, old.v))
+    new = replace(new, x=jnp.where(moving, new.x, old.x), v=jnp.where(moving, new.v, old.v))
+    kept = walls.cell_volume_codes(cfg)
+    if kept and cfg.density != "continuity":  # (continuity: their d rho/dt is 0)
+        new = replace(new, rho=jnp.where(walls.is_code(old.kind, kept), old.rho, new.rho))
+    return new
 
 
 def euler(cfg: Config) -> Integrator:
@@ -94,7 +101,7 @@ def leapfrog(cfg: Config) -> Integrator:
         r, aux = f(state)
         rho = aux.rho if cfg.density != "continuity" else state.rho
         h = aux.h if cfg.smoothing == "variable" else state.h
-        return Carry(replace(state, rho=rho, h=h), r, aux)
+        return Carry(_fix_walls(replace(state, rho=rho, h=h), state, cfg), r, aux)
 
     def step(carry, f, dt):
         s, r = carry.state, carry.rates

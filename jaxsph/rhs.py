@@ -181,6 +181,7 @@ def make_rhs(cfg: Config, remat: bool = False):
     rep = walls.repulsive_codes(cfg)
     adami = bool(walls.codes(cfg, lambda m: m.type == "dummy" and "adami" in
                              (m.pressure, m.velocity)))
+    cell_walls = walls.cell_volume_codes(cfg)
     fixed_rho = walls.codes(cfg, lambda m: m.type == "repulsive" or m.pressure == "adami")
     imgs = walls.images(cfg)
     if imgs and cfg.grad_h:
@@ -274,10 +275,12 @@ def make_rhs(cfg: Config, remat: bool = False):
                 (rho, p, v_visc), _ = row_pass(
                     lambda g: (walls.adami_fields(g["pairs"], g["W"], state, rho, p, params,
                                                   cfg, eos), ()))
+        # walls that keep their lattice cell's volume weigh rho_w V_w (walls.wall_masses)
+        m_sums = walls.wall_masses(state, rho, cell_walls) if cell_walls else m
         with jax.named_scope("eos"):
             c = eos.sound_speed(rho, state.u, params)
         common = dict(cfg=cfg, params=params, state=state, rho=rho, p=p, c=c, h=h,
-                      v_visc=v_visc)
+                      v_visc=v_visc, m=m_sums)
         image_fields = [None] * len(mirrors)
         if mirrors and "gravity" in cfg.effects:
             # g . (x_j' - x_j) per particle and image, once (not per tile): the

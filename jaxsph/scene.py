@@ -908,16 +908,20 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
     shape = t.get("shape", str, "box", choices=SHAPES)
     model = None
     if kind != 0:
-        from .walls import WALL_PRESSURES, WALL_TYPES, WALL_VELOCITIES, WallModel
+        from .walls import WALL_PRESSURES, WALL_TYPES, WALL_VELOCITIES, WALL_VOLUMES, WallModel
         btype = t.get("boundary", str, "dummy", choices=WALL_TYPES)
         wp = t.get("wall_pressure", str, "evolved", choices=WALL_PRESSURES)
         wv = t.get("wall_velocity", str, "zero", choices=WALL_VELOCITIES)
+        wvol = t.get("wall_volume", str, "mass", choices=WALL_VOLUMES)
         if btype == "repulsive" and (wp != "evolved" or wv != "zero"):
             raise t.err("boundary", "wall_pressure and wall_velocity are for dummy walls; "
                         "repulsive boundary particles take no part in the SPH sums")
-        model = WallModel(btype, wp, wv)
+        if wvol != "mass" and wp != "adami":
+            raise t.err("wall_volume", "is for dummy walls with wall_pressure = 'adami' "
+                        "(an evolved wall's density follows its own mass)")
+        model = WallModel(btype, wp, wv, volume=wvol)
     else:
-        for k in ("boundary", "wall_pressure", "wall_velocity"):
+        for k in ("boundary", "wall_pressure", "wall_velocity", "wall_volume"):
             if k in t.data:
                 raise t.err(k, "only wall blocks (kind = 'wall') have a boundary model")
     if shape != "box" and kind == 0:

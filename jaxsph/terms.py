@@ -58,9 +58,11 @@ class Context:
 
     def __init__(self, *, pairs, cfg, params, state, rho, p, c, h, W, F,
                  F_i=None, F_j=None, omega=None, v_j=None, v_visc=None, image=False,
-                 j_fields=None):
+                 j_fields=None, m=None):
         self.pairs, self.cfg, self.params, self.state = pairs, cfg, params, state
-        self.m, self.rho, self.p, self.c, self.h = state.m, rho, p, c, h
+        # m: the masses of the sums (default state.m; extrapolated walls: rho_w V_w)
+        self.m = state.m if m is None else m
+        self.rho, self.p, self.c, self.h = rho, p, c, h
         self.u = state.u
         self.W, self.F, self.F_i, self.F_j, self.omega = W, F, F_i, F_j, omega
         self.v = tuple(state.v[:, k] for k in range(cfg.dim))

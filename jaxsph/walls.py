@@ -16,6 +16,8 @@ density, ``g`` gravity, ``v_w`` the wall's prescribed velocity):
         p_w = [sum_f p_f W_wf + (g - a_w) . sum_f rho_f x_wf W_wf] / sum_f W_wf,
         rho_w = EOS^-1(p_w);
 
+  and (``wall_volume``) they keep either their mass (``'mass'``) or their lattice
+  cell's volume, weighing rho_w V_w in the sums (``'cell'``, :func:`wall_masses`);
   and their velocity in the viscous term either ``'zero'`` (the wall's own, prescribed
   velocity: the notes' version, a slip of order dx at the wall) or ``'adami'`` (no-slip
   that holds: ``v_w* = 2 v_w - sum_f v_f W_wf / sum_f W_wf``, Adami et al. 2012 eq. 22).
@@ -56,12 +58,16 @@ import numpy as np
 from .state import FLUID
 from .terms import Contribution
 
-__all__ = ["WallModel", "Ghost", "WALL_TYPES", "model_of", "codes", "is_code",
-           "adami_fields", "images", "mirror", "wall_repulsion", "crossing_mask"]
+__all__ = ["WallModel", "Ghost", "WALL_TYPES", "WALL_VOLUMES", "model_of", "codes", "is_code",
+           "adami_fields", "cell_volume_codes", "wall_masses", "images", "mirror",
+           "wall_repulsion", "crossing_mask"]
 
 WALL_TYPES = ("dummy", "repulsive")
 WALL_PRESSURES = ("evolved", "adami")
 WALL_VELOCITIES = ("zero", "adami")
+#: what an extrapolated-pressure wall particle keeps (:func:`wall_masses`): its mass
+#: ('mass', the default) or its lattice cell's volume ('cell')
+WALL_VOLUMES = ("mass", "cell")
 SLIPS = ("no_slip", "free_slip")
 
 
@@ -73,6 +79,7 @@ class WallModel:
     pressure: str = "evolved"
     velocity: str = "zero"
     name: str = ""
+    volume: str = "mass"  # 'adami' pressure: what the particle keeps (WALL_VOLUMES)
 
 
 @dataclass(frozen=True)
@@ -157,6 +164,34 @@ def adami_fields(pairs, W, state, rho, p, params, cfg, eos):
         sel = is_code(kind, vc)[:, None]
         v = jnp.where(sel, 2.0 * v_own - vt, v_own)
     return rho_own, p_own, v
+
+
+def cell_volume_codes(cfg) -> tuple:
+    """Codes of the extrapolated-pressure walls that keep their cell's volume."""
+    return codes(cfg, lambda m: m.type == "dummy" and m.pressure == "adami"
+                 and m.volume == "cell")
+
+
+def wall_masses(state, rho, cc):
+    """Masses of the right-hand side's sums: rho_w V_w for the walls of codes ``cc``.
+
+    A wall particle with ``volume = 'cell'`` keeps the volume of its lattice cell,
+    V_w = m_w / rho_w^0 (its block's mass and density: ``state.rho`` of such a particle
+    is never integrated), whatever density rho_w its pressure is extrapolated to, and
+    weighs m_w* = rho_w V_w in the sums (Adami et al. 2012 write their walls with
+    volumes, not masses).  With m_w kept instead (``'mass'``, the default),
+    V_w = m_w / rho_w shrinks where the fluid presses on the wall (rho_w > rho_w^0): a
+    fluid particle next to it sees less volume in the wall half of its support than in
+    the fluid half, sum_j V_j grad_i W_ij no longer vanishes, and the pressure term
+    (p_i / rho_i^2) sum_j m_j grad_i W_ij, of order p_i / dx rather than rho g, pulls the
+    first fluid row towards the wall.  Measured at the balanced column's start (cubic
+    spline, h = 1.3 dx; the interior's own lattice error is +0.011 g): the 2D tank's bottom
+    row -0.17 g (20 rows deep), the dam break's -0.34 g (40 rows), growing with the
+    depth in particles; with ``'cell'`` +0.011 g.  What each gives once the tank has
+    settled is in the README (Validation, the still tank row by row).  These masses
+    enter the forces pass (pressure, viscosity, continuity, diffusion); a summation
+    density, which the extrapolation needs first, counts m_w."""
+    return jnp.where(is_code(state.kind, cc), rho * (state.m / state.rho), state.m)
 
 
 def images(cfg) -> tuple:

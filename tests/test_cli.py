@@ -153,7 +153,7 @@ def test_info_lists_wall_models_ghost_planes_and_their_passes(tmp_path, capsys):
     assert main(["info", os.path.join(ROOT, "cases", "poiseuille_2d.toml")]) == 0
     out = capsys.readouterr().out
     assert ("walls        'bottom plate+top plate' dummy, pressure adami, velocity adami, "
-            "128 particles\n             compiled: wall_extrapolation\n") in out
+            "volume mass, 128 particles\n             compiled: wall_extrapolation\n") in out
     scene = tmp_path / "ghosts.toml"
     scene.write_text("""[scene]
 name = "ghosts"

@@ -61,9 +61,10 @@ def test_grad_matches_central_differences(name, rollout_loss):
     assert float(g) == pytest.approx(float(fd), rel=2e-5, abs=1e-12 * abs(float(val)))
 
 
-@pytest.fixture(scope="module")
-def tank_rollout():
-    """The hydrostatic tank (coarse: 10 x 10 fluid particles, Adami walls) with
+@pytest.fixture(scope="module", params=["mass", "cell"])
+def tank_rollout(request):
+    """The hydrostatic tank (coarse: 10 x 10 fluid particles, Adami walls keeping their
+    mass, or their cell's volume: then their weight rho_w V_w reads c0, rho0 and g too) with
     Fourtakas' density diffusion, 40 steps (rebuilds included), float64; loss: a fixed
     random linear functional of the final fluid state.  alpha = 0 (the term compiled,
     inactive): with the case's alpha = 0.1, pairs of the randomly moving fluid cross
@@ -76,7 +77,8 @@ def tank_rollout():
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
                         "cases", "hydrostatic_tank_2d.toml")
     sc = load(path, ["block.0.dx=0.01", "block.1.dx=0.01", 'scene.dtype="float64"',
-                     "effects.density_diffusion.form=fourtakas", "sph.rebuild_every=5"])
+                     "effects.density_diffusion.form=fourtakas", "sph.rebuild_every=5",
+                     f"block.1.wall_volume={request.param}"])
     cfg, st, prm = sc.cfg, sc.state, sc.params
     # a small random velocity: at rest the Pi_ij switch sits at v_ij . x_ij = 0
     rng = np.random.default_rng(3)

@@ -127,6 +127,67 @@ def test_density_diffusion_leaves_a_still_tank_alone(walls_kind):
     assert ratios[1] < ratios[0] / 90.0
 
 
+def _row_accelerations(path, sets):
+    """dv_y / |g| of the scene's initial state, per fluid row (bottom first), averaged
+    over the columns more than 3 dx from a side wall."""
+    sc = loads(open(path).read(), overrides=sets + ["scene.dtype=float64"])
+    rates, _ = _rhs(sc.state, sc.cfg, sc.params)
+    x, fl = np.asarray(sc.state.x), np.asarray(sc.state.kind) == 0
+    y, a = x[fl, 1], np.asarray(rates.dv)[fl, 1] / 9.81
+    dx = float(sc.cfg.dx)
+    inner = (x[fl, 0] > x[fl, 0].min() + 3 * dx) & (x[fl, 0] < x[fl, 0].max() - 3 * dx)
+    rows = np.unique(np.round(y / dx - 0.5).astype(int))
+    return np.array([a[inner & (np.round(y / dx - 0.5).astype(int) == r)].mean()
+                     for r in rows])
+
+
+def test_walls_that_keep_their_cells_volume_hold_the_balanced_columns_floor():
+    """The Tait column in balance over Adami walls, at t = 0 (2D tank, 20 rows deep, and
+    the dam break's column, 40 rows).  Inside the fluid every row feels the cubic
+    spline's lattice error, a_y = +0.0105 g (sum_j V_j x_ij (x) grad_i W_ij = 1.0105 I at
+    h = 1.3 dx).  The bottom row feels the same only where the wall particles keep their
+    cell's volume (``wall_volume = 'cell'``: they weigh rho_w V_w).  With their mass kept
+    (the default), rho_w > rho_w^0 leaves the wall half of the row's support with less
+    volume, and (p_i / rho_i^2) sum_j m_j grad_i W_ij pulls the row down in proportion to
+    its pressure: -0.17 g at 20 rows, -0.34 g at 40 (:func:`jaxsph.walls.wall_masses`)."""
+    pull = {}
+    for name in ("hydrostatic_tank_2d", "dam_break_2d"):
+        path = os.path.join(os.path.dirname(__file__), "..", "cases", f"{name}.toml")
+        cell = _row_accelerations(path, ["block.1.wall_volume=cell"])
+        interior = cell[2:-3]
+        assert np.allclose(interior, 0.0105, atol=5e-4)  # the lattice's own error
+        assert abs(cell[0] - interior.mean()) < 5e-4 and abs(cell[1] - interior.mean()) < 5e-4
+        mass = _row_accelerations(path, [])
+        np.testing.assert_allclose(mass[2:-3], interior, atol=1e-6)  # away from the wall
+        pull[name] = mass[0] - interior.mean()
+    assert -0.2 < pull["hydrostatic_tank_2d"] < -0.15
+    # the pull grows with the pressure at the floor: twice the depth, twice the pull
+    assert 1.8 < pull["dam_break_2d"] / pull["hydrostatic_tank_2d"] < 2.2
+
+
+def test_walls_that_keep_their_cells_volume_keep_their_density_with_summation():
+    """With summation density the step would set a wall particle's state.rho to its
+    extrapolated density; a wall of ``wall_volume = 'cell'`` keeps its block's, the
+    reference of its volume, and its mass in the sums follows rho_w (Poiseuille flow,
+    Adami walls)."""
+    path = os.path.join(os.path.dirname(__file__), "..", "cases", "poiseuille_2d.toml")
+    sets = ["block.1.wall_volume=cell", "block.2.wall_volume=cell", "scene.dtype=float64"]
+    sc = loads(open(path).read(), overrides=sets)
+    assert sc.cfg.density == "summation"
+    wall = np.asarray(sc.state.kind) != 0
+    rho0 = np.asarray(sc.state.rho)[wall]
+    sim = Simulation(sc.cfg, sc.state, sc.params, t_frame=sc.t_frame, n_frames=1,
+                     steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+    sim.run()
+    np.testing.assert_array_equal(np.asarray(sim.carry.state.rho)[wall], rho0)
+    rho_w = np.asarray(sim.carry.aux.rho)[wall]
+    assert np.abs(rho_w - rho0).max() > 1e-6  # the extrapolation moved them
+    m = walls.wall_masses(sim.carry.state, sim.carry.aux.rho,
+                          walls.cell_volume_codes(sc.cfg))
+    np.testing.assert_allclose(np.asarray(m)[wall],
+                               rho_w * np.asarray(sc.state.m)[wall] / rho0, rtol=1e-12)
+
+
 def test_density_diffusion_forms_agree_without_gravity():
     """Without gravity rho^H_ji = 0: both forms are Molteni's term, and the Fourtakas
     correction is not compiled."""
@@ -305,6 +366,8 @@ def test_a_particle_through_a_wall_stops_the_run_with_its_index():
      r"did you mean 'adami'"),
     (FRAME.format(layers=3, extra='boundary = "repulsive"\nwall_velocity = "adami"'),
      r"wall_pressure and wall_velocity are for dummy walls"),
+    (FRAME.format(layers=3, extra='wall_volume = "cell"'),
+     r"block\[1\].wall_volume: is for dummy walls with wall_pressure = 'adami'"),
     ('[[ghost]]\nside = "bottom"\nat = 0.3', r"fluid particle\(s\) inside a wall"),
     ('[[ghost]]\nside = "botom"', r"ghost\[0\].side: unknown value 'botom' \(did you mean 'bottom'\?\)"),
     ('[[ghost]]\nside = "bottom"\nvelocity = [0.0, 1.0]', r"moves only along itself"),
