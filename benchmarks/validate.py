@@ -273,6 +273,7 @@ def taylor_green_shifting(quick, out):
 TANK_WALLS = {
     "dummy_evolved": None,  # filled from the case file with wall_pressure = 'evolved'
     "dummy_adami": None,
+    "dummy_adami_cell": None,  # ... with wall_volume = 'cell'
     "ghost": """
 [[ghost]]
 side = "left"
@@ -322,10 +323,13 @@ def tank_scene(wall, t_end, gap=1.0):
     i = text.index('[[block]]\nname = "tank"')
     j = text.index("[time]")
     dx = 0.005
-    if wall in ("dummy_evolved", "dummy_adami"):
+    if wall in ("dummy_evolved", "dummy_adami", "dummy_adami_cell"):
         block = text[i:j]
         if wall == "dummy_evolved":
             block = block.replace('wall_pressure = "adami"', 'wall_pressure = "evolved"')
+        if wall == "dummy_adami_cell":
+            block = block.replace('wall_pressure = "adami"',
+                                  'wall_pressure = "adami"\nwall_volume = "cell"')
         # move the frame so its first row is gap*dx from the fluid's first row
         off = (gap - 1.0) * dx
         block = block.replace("lo = [0.0, 0.0]", f"lo = [{-off}, {-off}]").replace(
@@ -353,6 +357,21 @@ def _tank_metrics(frames, c0):
         vn.append(np.max(np.linalg.norm(s["v"][f], axis=1)) / np.sqrt(g * H))
     ref = exact.hydrostatic_pressure_tait(0.0025, H, rho0, g, c0, 7.0)
     return np.mean(pb) / ref - 1.0, max(vn)
+
+
+def _row_errors(frames, c0, rows=4):
+    """p / the Tait column's p - 1 of the ``rows`` fluid rows nearest the floor (rows by
+    their initial lattice index), each averaged over the second half of the frames."""
+    H, g, rho0, dx = 0.1, 9.81, 1000.0, 0.005
+    f0 = frames[0][1]["kind"] == 0
+    k = np.floor(frames[0][1]["x"][:, 1] / dx).astype(int)
+    out = []
+    for r in range(rows):
+        sel = f0 & (k == r)
+        out.append(np.mean([aux["p"][sel].mean() / exact.hydrostatic_pressure_tait(
+            s["x"][sel, 1], H, rho0, g, c0, 7.0).mean() - 1.0
+            for _, s, aux in frames[len(frames) // 2:]]))
+    return out
 
 
 def _min_wall_distance(frames):
@@ -410,8 +429,12 @@ def boundaries(quick, out):
                             None, None, wall_s))
             continue
         e, vn = _tank_metrics(frames, float(sc.params.c0))
+        note = f"max|v|/sqrt(gH) {vn:.2e}"
+        if wall.startswith("dummy"):  # the rows above the floor's (an odd-even pattern?)
+            note += "; rows 0-3: " + " ".join(f"{100 * r:+.2f}%" for r in
+                                              _row_errors(frames, float(sc.params.c0)))
         rows.append(row(f"boundary:{wall}", sc.n_particles, "bottom p error", e, None, None,
-                        wall_s, f"max|v|/sqrt(gH) {vn:.2e}"))
+                        wall_s, note))
         bars.append((wall, e, vn))
     gaps = (0.5, 1.0, 2.0) if quick else (0.5, 1.0, 1.5, 2.0)  # whole lattices of dx/2
     for wall in ("dummy_adami", "repulsive"):
