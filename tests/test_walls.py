@@ -127,10 +127,11 @@ def test_density_diffusion_leaves_a_still_tank_alone(walls_kind):
     assert ratios[1] < ratios[0] / 90.0
 
 
-def _row_accelerations(path, sets):
-    """dv_y / |g| of the scene's initial state, per fluid row (bottom first), averaged
-    over the columns more than 3 dx from a side wall."""
-    sc = loads(open(path).read(), overrides=sets + ["scene.dtype=float64"])
+def _row_accelerations(path, sets, text=None):
+    """dv_y / |g| of the scene's initial state (the file at ``path``, or ``text``), per
+    fluid row (bottom first), averaged over the columns more than 3 dx from a side wall."""
+    text = open(path).read() if text is None else text
+    sc = loads(text, overrides=sets + ["scene.dtype=float64"])
     rates, _ = _rhs(sc.state, sc.cfg, sc.params)
     x, fl = np.asarray(sc.state.x), np.asarray(sc.state.kind) == 0
     y, a = x[fl, 1], np.asarray(rates.dv)[fl, 1] / 9.81
@@ -163,6 +164,25 @@ def test_walls_that_keep_their_cells_volume_hold_the_balanced_columns_floor():
     assert -0.2 < pull["hydrostatic_tank_2d"] < -0.15
     # the pull grows with the pressure at the floor: twice the depth, twice the pull
     assert 1.8 < pull["dam_break_2d"] / pull["hydrostatic_tank_2d"] < 2.2
+
+
+@pytest.mark.parametrize("pressure", ["evolved", "adami"])
+def test_a_hydrostatic_wall_block_starts_the_tank_in_balance(pressure):
+    """``hydrostatic`` on the wall block, as on the water's, gives its particles the
+    balanced column's density continued below the floor, and the mass that goes with it:
+    the bottom rows then start with the interior's lattice error only, with the wall's
+    mass kept.  From walls at rho0, evolved walls hold no pressure at the start (the
+    bottom row falls at 9.3 g) and Adami walls pull it down (-0.17 g)."""
+    text = open(_TANK).read()
+    assert text.count("density = 1000.0") == 1  # the wall block's
+    hydro = text.replace("density = 1000.0", "hydrostatic = { surface = 0.1, g = 9.81 }")
+    sets = [f"block.1.wall_pressure={pressure}"]
+    a = _row_accelerations(None, sets, text=hydro)
+    interior = a[2:-3].mean()
+    assert abs(interior - 0.0105) < 5e-4
+    assert abs(a[0] - interior) < 1e-3 and abs(a[1] - interior) < 1e-3
+    a0 = _row_accelerations(None, sets, text=text)
+    assert a0[0] < (-5.0 if pressure == "evolved" else -0.1)
 
 
 def test_walls_that_keep_their_cells_volume_keep_their_density_with_summation():
