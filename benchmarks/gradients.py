@@ -139,14 +139,17 @@ def breakdown(cfg, st, prm, search, nbrs, a):
     same steps with the initial list kept (no rebuilds: the cost of the physics alone),
     and the gradients with 'step' and 'nested'.  Their differences give the rebuilds'
     share of the forward, the backward pass per step (grad 'step' - forward: one step
-    recomputation + its vjp) and what 'nested' adds (its group recomputation)."""
+    recomputation + its vjp) and what 'nested' adds (its group recomputation).  Each
+    round runs all four back to back; every column is the median over the rounds of that
+    round's own value (the machine's speed can flip by 1.3x between rounds, and
+    differences of medians taken at different speeds would mix them)."""
     init, step, _ = simulate.make_step(cfg)
 
     def ke(c):
         return 0.5 * jnp.sum(c.state.m * jnp.sum(c.state.v ** 2, 1))
 
     print(f"Where the time goes, Taylor-Green 2D, N = {st.n}, {cfg.dtype}, "
-          f"rebuild_every {cfg.rebuild_every}, ms per step (median of {a.repeat})")
+          f"rebuild_every {cfg.rebuild_every}, ms per step (median of {a.repeat} rounds)")
     print("| T | forward | fixed list | rebuilds | grad step | grad nested | backward "
           "(step - fwd) | backward / fixed | nested - step |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -160,19 +163,27 @@ def breakdown(cfg, st, prm, search, nbrs, a):
             return ke(lax.scan(lambda c, _: (step(c, nbrs.idx, p), None), c, None,
                                length=T)[0])
 
+        fns = {"fwd": jax.jit(lambda p: ke(rolls["none"](st, p, nbrs)[0])),
+               "fixed": jax.jit(fixed)}
+        for cp in ("step", "nested"):
+            fns[cp] = jax.jit(jax.grad(lambda p, r=rolls[cp]: ke(r(st, p, nbrs)[0])))
+        rounds = []
         with neighbours.quiet():
-            t = {"fwd": _time(jax.jit(lambda p: ke(rolls["none"](st, p, nbrs)[0])), (prm,),
-                              a.repeat),
-                 "fixed": _time(jax.jit(fixed), (prm,), a.repeat)}
-            for cp in ("step", "nested"):
-                g = jax.jit(jax.grad(lambda p, r=rolls[cp]: ke(r(st, p, nbrs)[0])))
-                t[cp] = _time(g, (prm,), a.repeat)
-        ms = {key: 1e3 * v / T for key, v in t.items()}
-        back = ms["step"] - ms["fwd"]
-        print(f"| {T} | {ms['fwd']:.2f} | {ms['fixed']:.2f} | "
-              f"{1 - ms['fixed'] / ms['fwd']:.0%} | {ms['step']:.2f} | {ms['nested']:.2f} | "
-              f"{back:.2f} | {back / ms['fixed']:.2f} | {ms['nested'] - ms['step']:.2f} |",
-              flush=True)
+            for f in fns.values():  # compile and warm up
+                jax.block_until_ready(f(prm))
+            for _ in range(a.repeat):
+                ms = {}
+                for key, f in fns.items():
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(f(prm))
+                    ms[key] = 1e3 * (time.perf_counter() - t0) / T
+                back = ms["step"] - ms["fwd"]
+                rounds.append([ms["fwd"], ms["fixed"], 1 - ms["fixed"] / ms["fwd"], ms["step"],
+                               ms["nested"], back, back / ms["fixed"],
+                               ms["nested"] - ms["step"]])
+        med = [sorted(col)[len(col) // 2] for col in zip(*rounds)]
+        print(f"| {T} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.0%} | {med[3]:.2f} | "
+              f"{med[4]:.2f} | {med[5]:.2f} | {med[6]:.2f} | {med[7]:.2f} |", flush=True)
 
 
 if __name__ == "__main__":
