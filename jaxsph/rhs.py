@@ -157,6 +157,17 @@ def check_config(cfg: Config) -> None:
     if cfg.density != "continuity" and "continuity" in cfg.effects:
         raise ValueError(f"Config.effects has 'continuity', but Config.density = "
                          f"{cfg.density!r} sums the density")
+    for k, model in enumerate(cfg.walls):
+        for name, allowed in (("type", walls.WALL_TYPES), ("pressure", walls.WALL_PRESSURES),
+                              ("velocity", walls.WALL_VELOCITIES),
+                              ("volume", walls.WALL_VOLUMES)):
+            v = getattr(model, name)
+            if v not in allowed:
+                raise ValueError(f"Config.walls[{k}].{name} = {v!r}; choose one of "
+                                 f"{', '.join(allowed)}")
+        if model.volume == "cell" and (model.type, model.pressure) != ("dummy", "adami"):
+            raise ValueError(f"Config.walls[{k}].volume = 'cell' is for dummy walls with "
+                             f"pressure = 'adami', not {model.type} / {model.pressure}")
 
 
 @functools.lru_cache(maxsize=64)

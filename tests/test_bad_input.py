@@ -526,6 +526,9 @@ def _tg_small():
     ("density", "Config.density = 'sph'; choose one of continuity"),
     ("diffusion_form", "Config.diffusion_form = 'antuono'; choose one of fourtakas, molteni"),
     ("continuity", "Config.density = 'continuity' integrates d rho/dt: add 'continuity'"),
+    ("wall_pressure", "Config.walls[0].pressure = 'adamy'; choose one of evolved, adami"),
+    ("wall_volume", "Config.walls[0].volume = 'cell' is for dummy walls with pressure = "
+                    "'adami', not dummy / evolved"),
     ("lo_list", "Config.lo must be a tuple"),
     ("hi_below_lo", "Config.hi (-1.0, -1.0) must be above Config.lo"),
     ("v_3d", "State.v has shape (100, 3); expected (100, 2)"),
@@ -551,6 +554,11 @@ def test_a_simulation_refuses_inputs_that_do_not_fit(what, message):
         cfg = cfg.replace(diffusion_form="antuono")
     elif what == "continuity":
         cfg = cfg.replace(effects=tuple(e for e in cfg.effects if e != "continuity"))
+    elif what in ("wall_pressure", "wall_volume"):  # a wall model built by hand
+        from jaxsph.walls import WallModel
+        model = (WallModel("dummy", "adamy") if what == "wall_pressure"
+                 else WallModel("dummy", "evolved", volume="cell"))
+        cfg = cfg.replace(has_walls=True, walls=(model,))
     elif what == "lo_list":
         cfg = cfg.replace(lo=list(cfg.lo))
     elif what == "hi_below_lo":
