@@ -1,7 +1,9 @@
-"""Energy equation for gas dynamics: pressure work plus artificial-viscosity heating.
+"""Energy equation for gas dynamics: pressure work plus viscous heating.
 
 Symbols: ``u`` specific internal energy, ``v_ij = v_i - v_j``, ``grad_i W_ij = F x_ij``,
-``Pi_ij`` Monaghan's artificial viscosity (0 when that term is off).
+``Pi_ij`` Monaghan's artificial viscosity (0 when that term is off), ``K_ij`` the
+physical viscosity's pair coefficient, dv_i/dt = sum_j K_ij v_ij
+(:func:`jaxsph.viscosity.morris_coefficient`; 0 when that term is off).
 
 * ``asymmetric`` (default; Monaghan 1992, eq. 2.23 with the viscous part halved):
       du_i/dt = sum_j m_j (p_i/rho_i^2 + Pi_ij/2) v_ij . grad_i W_ij
@@ -20,13 +22,18 @@ Symbols: ``u`` specific internal energy, ``v_ij = v_i - v_j``, ``grad_i W_ij = F
   p/rho^2): only the work that matches the momentum equation's pressure force conserves
   the total energy (with the p/rho^2 work a gas cloud lost 1.5% of its kinetic-to-internal
   exchange).
+* with ``physical_viscosity`` (either form): its heating
+      du_i/dt += -1/2 sum_j K_ij |v_ij|^2,
+  the kinetic energy the Morris force takes out (1/2 sum_ij m_i K_ij |v_ij|^2, as
+  m_i K_ij is symmetric), so the total energy is conserved with it too.  Without it a
+  gas Taylor-Green vortex lost the whole of its viscous dissipation from KE + U.
 Compiled only when the EOS needs internal energy.
 """
 from __future__ import annotations
 
 from . import pressure
 from .terms import Contribution
-from .viscosity import monaghan_pi
+from .viscosity import monaghan_pi, morris_coefficient
 
 __all__ = ["energy", "FORMS"]
 
@@ -64,5 +71,14 @@ def _symmetric(ctx):
 FORMS = {"asymmetric": _asymmetric, "symmetric": _symmetric}
 
 
+def viscous_heating(ctx):
+    """-1/2 K_ij |v_ij|^2 per pair (the physical viscosity's heat), with the velocities
+    the viscous term uses (extrapolated wall velocities where modelled)."""
+    return -0.5 * morris_coefficient(ctx) * sum(d * d for d in ctx.dv_visc)
+
+
 def energy(ctx) -> Contribution:
-    return Contribution(u=FORMS[ctx.cfg.energy_form](ctx))
+    du = FORMS[ctx.cfg.energy_form](ctx)
+    if "physical_viscosity" in ctx.cfg.effects:
+        du = du + viscous_heating(ctx)
+    return Contribution(u=du)

@@ -19,6 +19,10 @@ viscosity mu (``Params.mu``), the same for every particle:
 
     dv_i/dt = sum_j m_j (mu_i + mu_j) x_ij.grad_i W_ij / (rho_i rho_j (r_ij^2 + eta^2)) v_ij,
     eta^2 = 0.01 h_ij^2.
+
+Written dv_i/dt = sum_j K_ij v_ij (K_ij <= 0, m_i K_ij symmetric), the force takes
+kinetic energy out at the rate 1/2 sum_ij m_i K_ij |v_ij|^2; the energy equation puts it
+back as heat, du_i/dt = -1/2 sum_j K_ij |v_ij|^2 (:mod:`jaxsph.energy`).
 """
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ import jax.numpy as jnp
 
 from .terms import Contribution
 
-__all__ = ["monaghan_pi", "artificial", "morris"]
+__all__ = ["monaghan_pi", "morris_coefficient", "artificial", "morris"]
 
 
 def monaghan_pi(ctx):
@@ -50,10 +54,17 @@ def artificial(ctx) -> Contribution:
     return Contribution(x=-ctx.j("m") * pi * ctx.F)
 
 
+def morris_coefficient(ctx):
+    """K_ij = m_j (mu_i + mu_j) x_ij.grad_i W_ij / (rho_i rho_j (r_ij^2 + eta^2)) for every
+    pair (computed once, shared with the energy equation's viscous heating)."""
+    if "K_visc" not in ctx.shared:
+        hij = ctx.h_mean
+        r2 = ctx.pairs.r2
+        # m_j / (rho_i rho_j) = V_j / rho_i, gathered per particle (terms.PARTICLE_FIELDS)
+        ctx.shared["K_visc"] = (ctx.j("vol") * ctx.i("inv_rho") * 2.0 * ctx.params.mu
+                                * ctx.F * r2 / (r2 + 0.01 * hij * hij))
+    return ctx.shared["K_visc"]
+
+
 def morris(ctx) -> Contribution:
-    hij = ctx.h_mean
-    r2 = ctx.pairs.r2
-    # m_j / (rho_i rho_j) = V_j / rho_i, gathered per particle (terms.PARTICLE_FIELDS)
-    coef = (ctx.j("vol") * ctx.i("inv_rho") * 2.0 * ctx.params.mu * ctx.F * r2
-            / (r2 + 0.01 * hij * hij))
-    return Contribution(v=coef)
+    return Contribution(v=morris_coefficient(ctx))

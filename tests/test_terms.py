@@ -273,25 +273,39 @@ def test_grad_h_force_and_energy_rate_are_the_derivatives_of_the_thermal_energy(
                                    atol=1e-13 * np.abs(m[:, None] * dv).sum())
 
 
+@pytest.mark.parametrize("viscosity", [("artificial_viscosity",), ("physical_viscosity",),
+                                       ("artificial_viscosity", "physical_viscosity")])
 @pytest.mark.parametrize("pgrad", ["over_rho_squared", "over_rho_product"])
 @pytest.mark.parametrize("form", ["asymmetric", "symmetric"])
-def test_the_energy_equation_conserves_energy_with_either_pressure_gradient(pgrad, form):
+def test_the_energy_equation_conserves_energy_with_either_pressure_gradient(pgrad, form,
+                                                                            viscosity):
     """sum_i m_i (v_i . dv_i/dt + du_i/dt) = 0 to round-off on a random gamma-law cloud
-    with artificial viscosity, for both pressure-gradient forms and both energy forms:
-    the pressure work is the momentum form's own. With the p/rho^2 work beside the
-    product form (before) dE/dt was 1.5% of the kinetic-to-internal exchange."""
+    with artificial and/or physical viscosity, for both pressure-gradient forms and both
+    energy forms: the pressure work is the momentum form's own, and each viscosity's heat
+    is the kinetic energy it takes out. With the p/rho^2 work beside the product form
+    (before) dE/dt was 1.5% of the kinetic-to-internal exchange; without the Morris
+    heating (before, 12-24) the physical viscosity's whole dissipation was lost."""
     state = random_cloud(n=30, spread=1.0, seed=7, energy=True)
-    cfg = cfg_for(h=H, kernel="cubic_spline", effects=("pressure", "artificial_viscosity",
-                                                        "energy"),
+    cfg = cfg_for(h=H, kernel="cubic_spline", effects=("pressure", *viscosity, "energy"),
                   density="summation", eos="gamma_law", pressure_gradient=pgrad,
                   energy_form=form)
-    prm = Params.create(2, jnp.float64, h_factor=1.3, gamma=1.4, alpha=1.0, beta=2.0)
-    rt, _ = make_rhs(cfg)(state, prm, neighbour_idx(state, cfg))
+    prm = Params.create(2, jnp.float64, h_factor=1.3, gamma=1.4, alpha=1.0, beta=2.0,
+                        mu=0.05)
+    rhs = make_rhs(cfg)
+    idx = neighbour_idx(state, cfg)
+    rt, _ = rhs(state, prm, idx)
     m, v = np.asarray(state.m), np.asarray(state.v)
     dke = np.sum(m * np.sum(v * np.asarray(rt.dv), -1))
     du = np.sum(m * np.asarray(rt.du))
     assert abs(dke) > 1e-3  # the cloud exchanges energy
     assert abs(dke + du) < 1e-12 * abs(dke), (dke, du)
+    if viscosity == ("physical_viscosity",):
+        # the viscous part alone: what the force takes out, the heating puts in
+        rt0, _ = rhs(state, dataclasses.replace(prm, mu=jnp.zeros_like(prm.mu)), idx)
+        d_visc = np.sum(m * np.sum(v * (np.asarray(rt.dv) - np.asarray(rt0.dv)), -1))
+        heat = np.sum(m * (np.asarray(rt.du) - np.asarray(rt0.du)))
+        assert d_visc < -1e-4, d_visc  # the viscosity dissipates
+        np.testing.assert_allclose(heat, -d_visc, rtol=1e-12)
 
 
 @pytest.mark.parametrize("spacing", [1.0, 1.25])
@@ -368,3 +382,24 @@ def test_derived_fields_at_j_use_the_senders_own_fields():
                                rtol=1e-14)
     np.testing.assert_allclose(np.asarray(ctx.j("vol")), (1.0 / rho)[np.asarray(idx)],
                                rtol=1e-14)
+
+
+@pytest.mark.parametrize("fmt", ["sparse", "dense"])
+def test_a_lone_particle_feels_nothing(fmt):
+    """One particle, no neighbours: zero rates in either list format.  The sparse list's
+    (2, M) index array was taken for 2 rows of particles and tiled ('tiles of rows need
+    the dense neighbour format')."""
+    from jaxsph.state import Config, State
+    cfg = Config(dim=2, lo=(0.0, 0.0), hi=(1.0, 1.0), periodic=(False, False), dx=0.1,
+                 h_max=0.13, effects=("continuity", "pressure", "artificial_viscosity"),
+                 density="continuity", eos="tait", neighbour_format=fmt, dtype="float64",
+                 skin=0.0)
+    st = State(x=jnp.array([[0.5, 0.5]]), v=jnp.array([[0.3, -0.2]]), rho=jnp.ones(1),
+               m=jnp.full(1, 0.01), kind=jnp.zeros(1, jnp.int32))
+    prm = Params.create(2, jnp.float64, h_factor=1.3, c0=10.0, rho0=1.0)
+    # padding only (index N = 1), as jax-md allocates a list with no pairs
+    idx = jnp.ones((2, 4) if fmt == "sparse" else (1, 4), jnp.int32)
+    rates, aux = make_rhs(cfg)(st, prm, idx)
+    np.testing.assert_array_equal(np.asarray(rates.dv), 0.0)
+    np.testing.assert_array_equal(np.asarray(rates.drho), 0.0)
+    assert float(aux.rho[0]) == 1.0
