@@ -18,7 +18,9 @@ Kernels (name: f(q), kappa, reference):
   infinite support in theory; here it is truncated at q = 3 and ``sigma_d`` is the exact
   constant of the truncated kernel, so the truncated kernel still integrates to 1
   (the untruncated constants 1/pi^(d/2) would give 0.99998, 0.99988, 0.99956 in 1D/2D/3D).
-  W jumps by about 1.2e-4 W(0) at the cut-off.
+  W jumps by about 1.2e-4 W(0) at the cut-off, and grad W has no term for that jump:
+  the first moment -(1/d) int r dW/dr dV falls short of 1 by 4.2e-4, 1.1e-3 and
+  2.5e-3 in 1D/2D/3D, so an SPH gradient of a linear field reads that much low.
 * ``bell``: (1 + 3q)(1 - q)^3; kappa = 1 (Lucy 1977).
 * ``cubic_spline``: 2/3 - q^2 + q^3/2 on [0,1), (2-q)^3/6 on [1,2); kappa = 2
   (Monaghan & Lattanzio 1985).

@@ -157,6 +157,20 @@ def check_config(cfg: Config) -> None:
     if cfg.density != "continuity" and "continuity" in cfg.effects:
         raise ValueError(f"Config.effects has 'continuity', but Config.density = "
                          f"{cfg.density!r} sums the density")
+    if cfg.grad_h and (cfg.smoothing != "variable" or cfg.density != "summation"):
+        # (the scene loader refuses these with a file/key message; a hand-built Config
+        # failed with an IndexError deep in the Newton solve, or ran another density)
+        raise ValueError(f"Config.grad_h needs smoothing = 'variable' and density = "
+                         f"'summation' (the grad-h terms solve h and the plain sum "
+                         f"together), not {cfg.smoothing!r} / {cfg.density!r}")
+    if cfg.grad_h and cfg.pressure_gradient != "over_rho_squared":
+        raise ValueError(f"Config.grad_h has its own pressure gradient, p/(Omega rho^2) "
+                         f"(Price 2012); Config.pressure_gradient = "
+                         f"{cfg.pressure_gradient!r} would be silently replaced by it")
+    if "energy" in cfg.effects and "pressure" not in cfg.effects:
+        raise ValueError("Config.effects has 'energy' without 'pressure': the energy "
+                         "equation's pressure work is the pressure force's counterpart "
+                         "(without the force it would heat or cool the gas for nothing)")
     for k, model in enumerate(cfg.walls):
         for name, allowed in (("type", walls.WALL_TYPES), ("pressure", walls.WALL_PRESSURES),
                               ("velocity", walls.WALL_VELOCITIES),
@@ -206,9 +220,10 @@ def make_rhs(cfg: Config, remat: bool = False):
         n = state.n
         dense = cfg.neighbour_format == "dense"
         # a dense list's pair passes go a tile of rows at a time (jaxsph.tiles); grad-h's
-        # Newton solve needs every particle's h in each iteration, so it takes one
-        rows = n if cfg.grad_h or not dense else tiles.tile_rows(n, idx.shape[1],
-                                                                  cfg.tile_slots)
+        # Newton solve needs every particle's h in each iteration, so it takes one (a
+        # sparse list, (2, M), is one tile too: its leading axis is not the particles')
+        rows = idx.shape[0] if cfg.grad_h or not dense else tiles.tile_rows(
+            n, idx.shape[1], cfg.tile_slots)
         h = None
         if not cfg.grad_h:
             # h from the density at hand (lagged by one step for summation density),
@@ -261,7 +276,7 @@ def make_rhs(cfg: Config, remat: bool = False):
             return tiles.map_rows(lambda start, it: fn(geometry(start, it)), idx, rows,
                                   remat)
 
-        if cfg.grad_h:  # one pass (rows = n), remat'ed like the others where asked
+        if cfg.grad_h:  # one pass (one tile), remat'ed like the others where asked
             (rho, h), _ = row_pass(lambda g: ((g["rho"], g["h"]), ()))
         elif cfg.density in density.SUMMATIONS:
             w_self = kern.w(jnp.zeros_like(m), h, cfg.dim)

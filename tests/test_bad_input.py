@@ -529,6 +529,10 @@ def _tg_small():
     ("wall_pressure", "Config.walls[0].pressure = 'adamy'; choose one of evolved, adami"),
     ("wall_volume", "Config.walls[0].volume = 'cell' is for dummy walls with pressure = "
                     "'adami', not dummy / evolved"),
+    ("grad_h_constant", "Config.grad_h needs smoothing = 'variable' and density = "
+                        "'summation'"),
+    ("grad_h_product", "Config.grad_h has its own pressure gradient"),
+    ("energy_no_pressure", "Config.effects has 'energy' without 'pressure'"),
     ("lo_list", "Config.lo must be a tuple"),
     ("hi_below_lo", "Config.hi (-1.0, -1.0) must be above Config.lo"),
     ("v_3d", "State.v has shape (100, 3); expected (100, 2)"),
@@ -559,6 +563,16 @@ def test_a_simulation_refuses_inputs_that_do_not_fit(what, message):
         model = (WallModel("dummy", "adamy") if what == "wall_pressure"
                  else WallModel("dummy", "evolved", volume="cell"))
         cfg = cfg.replace(has_walls=True, walls=(model,))
+    elif what == "grad_h_constant":  # IndexError deep in the Newton solve before
+        cfg = cfg.replace(grad_h=True, density="summation",
+                          effects=tuple(e for e in cfg.effects if e != "continuity"))
+    elif what == "grad_h_product":  # ran the grad-h form instead
+        cfg = cfg.replace(grad_h=True, smoothing="variable", density="summation",
+                          pressure_gradient="over_rho_product",
+                          effects=tuple(e for e in cfg.effects if e != "continuity"))
+    elif what == "energy_no_pressure":
+        cfg = cfg.replace(effects=tuple(e for e in cfg.effects if e != "pressure")
+                          + ("energy",))
     elif what == "lo_list":
         cfg = cfg.replace(lo=list(cfg.lo))
     elif what == "hi_below_lo":
