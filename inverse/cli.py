@@ -29,22 +29,22 @@ def _err(msg: str) -> int:
 
 
 def add_parsers(sub):
+    from jaxsph.cli import add_overrides
     c = sub.add_parser("calibrate", help="fit parameters to reference data (CALIB.toml)")
     c.add_argument("calibration")
     c.add_argument("--iterations", type=int, help="override optimizer.iterations")
     c.add_argument("--t-end", type=float, help="override [case] t_end (the run's length)")
     c.add_argument("--history",
                    help="history file (.json, .h5 or .hdf5; default [output] history)")
-    c.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="scene override, applied after the file's [case] set")
+    add_overrides(c, "scene override, applied after the file's [case] set")
     c.add_argument("--overwrite", action="store_true", help="replace an existing history")
-    c.add_argument("--quiet", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress output")
     s = sub.add_parser("sweep", help="run a vmapped batch of parameter values")
     s.add_argument("scene")
     s.add_argument("--param", action="append", required=True, metavar="NAME=LO:HI:N",
                    help="NAME=LO:HI:N (linspace) or NAME=V1,V2,...; several: the grid")
-    s.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    s.add_argument("--t-end", type=float)
+    add_overrides(s)
+    s.add_argument("--t-end", type=float, help="override time.t_end")
     s.add_argument("--out", help="output HDF5 (default SCENE_sweep.h5)")
     s.add_argument("--observable", default="kinetic_energy",
                    help="summary per member: kinetic_energy, max_speed, max_density, front")
@@ -58,8 +58,8 @@ def add_parsers(sub):
                    help="keep the scene's automatic dt, set for its own constants (default: "
                         "lowered to cfl x the strictest member's time-step limit at the "
                         "start)")
-    s.add_argument("--overwrite", action="store_true")
-    s.add_argument("--quiet", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    s.add_argument("--quiet", action="store_true", help="no progress output")
 
 
 def main(args) -> int:
@@ -92,9 +92,11 @@ def _calibrate(args) -> int:
     why = history_problem(early)  # before the twin reference runs (minutes, for a dam break)
     if why:
         return _err(why)
+    from jaxsph.scene import SceneError, parse_unset
     try:
-        pb = problem.load(args.calibration, ov, sets=args.set)
-    except (problem.CalibrationError, KeyError) as e:  # KeyError's str() adds quotes
+        unsets = [parse_unset(u) for u in args.unset]
+        pb = problem.load(args.calibration, ov, sets=unsets + list(args.set))
+    except (problem.CalibrationError, SceneError, KeyError) as e:  # KeyError's str() quotes
         return _err(e.args[0] if isinstance(e, KeyError) else str(e))
     hist = args.history or pb.history or default
     why = None if hist == early else history_problem(hist)
@@ -180,7 +182,7 @@ def _write_history(path, fit, pb):
 
 
 def _sweep(args) -> int:
-    from jaxsph.cli import output_problem, stop_requests
+    from jaxsph.cli import output_problem, scene_error, scene_overrides, stop_requests
     from jaxsph.scene import SceneError, load
     from . import sweep
     log = _log(args.quiet)
@@ -188,11 +190,14 @@ def _sweep(args) -> int:
         sweep.split_cpu(args.cpu_devices)  # before the scene makes any JAX array
         values = sweep.grid([sweep.parse_param(p) for p in args.param])
         sweep.check_values(values)
-        sc = load(args.scene, args.set, t_end=args.t_end)
+        sc = load(args.scene, scene_overrides(args), t_end=args.t_end)
         # the EOS's own ranges (gamma-law gamma) and what the run's dtype holds
         sweep.check_values(values, sc.cfg.eos, sc.cfg.dtype)
         sweep.check_observable(args.observable, sc.cfg)
-    except (SceneError, sweep.SweepError) as e:
+        sweep.check_read(values, sc)  # before the output's check: what to fix first
+    except SceneError as e:
+        return _err(scene_error(e, args))
+    except sweep.SweepError as e:
         return _err(str(e))
     out = (args.out if args.out is not None else
            os.path.splitext(os.path.basename(sc.path))[0] + "_sweep.h5")

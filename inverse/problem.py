@@ -258,7 +258,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         raise CalibrationError(f"must be >= 0, got {iterations}", file=file,
                                key="optimizer.iterations")
     if "t_end" in raw.get("case", {}) and any(
-            s.split("=", 1)[0].strip() == "time.t_end" for s in sets):
+            isinstance(s, str) and s.split("=", 1)[0].strip() == "time.t_end"
+            for s in sets):
         raise CalibrationError("the run's length is [case] t_end (or --t-end) here, not "
                                "the scene's time.t_end: drop --set time.t_end", file=file,
                                key="case.t_end")

@@ -401,6 +401,21 @@ def check_observable(observable: str, cfg) -> None:
         raise SweepError(f"--observable front: {why}")
 
 
+def _check_read(values, cfg, state, params, idx) -> None:
+    unread = dependence.not_read(values, cfg, state, params, idx)
+    if unread:  # every member would be the same run
+        raise SweepError(f"--param {dependence.explain(unread, cfg)}")
+
+
+def check_read(values: dict, sc) -> None:
+    """SweepError if the scene ``sc``'s compiled step reads none of a swept parameter
+    (every member would be the same run)."""
+    search = neighbours.make(sc.cfg, warn=False)
+    with neighbours.quiet():
+        nbrs = search.allocate(sc.state.x)
+    _check_read(values, sc.cfg, sc.state, sc.params, nbrs.idx)
+
+
 def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
               capacity_factor: float = 1.25, devices=None, keep_frames: bool = True,
               member_batch: int = 0, log=None, interrupted=None,
@@ -436,9 +451,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     mult = 1.25  # the cell lists' room per cell, as a Simulation starts with
     search = neighbours.make(cfg, warn=False, capacity_multiplier=mult)
     nbrs = neighbours.allocate_with_room(search, st0.x, capacity_factor)
-    unread = dependence.not_read(values, cfg, st0, prm0, nbrs.idx)
-    if unread:  # every member would be the same run
-        raise SweepError(f"--param {dependence.explain(unread, cfg)}")
+    _check_read(values, cfg, st0, prm0, nbrs.idx)
     for name in ("h_factor", "wall_r0"):  # h_factor, constant h: pairs beyond the cut-off
         # would be missing; variable h: a dummy wall thinner than kappa h, which the
         # scene file refuses; wall_r0: a force past the list's reach

@@ -15,6 +15,7 @@ A signal ignored when the run starts (SIGINT for a script's background job) stay
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import dataclasses
 import math
@@ -42,18 +43,51 @@ class _Parser(argparse.ArgumentParser):
     :func:`main` instead of a usage block and ``SystemExit``."""
 
     def error(self, message):
-        raise _UsageError(f"{self.prog}: {message}")
+        # 'jaxsph: error: run: unrecognized arguments: spline (see jaxsph run --help)'
+        sub = self.prog.split(" ", 1)[1] + ": " if " " in self.prog else ""
+        raise _UsageError(f"{sub}{message}", self.prog)
+
+
+def add_overrides(parser, set_help="override a scene value (TOML syntax), repeatable"):
+    """--set and --unset (the scene overrides, :func:`scene_overrides`) on ``parser``."""
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                        help=set_help)
+    parser.add_argument("--unset", action="append", default=[], metavar="SECTION.KEY",
+                        help="remove a key the scene file sets (e.g. --unset time.cfl "
+                             "--set time.dt=1e-5), repeatable; applied before --set")
+
+
+def scene_overrides(args, extra=()) -> list:
+    """The overrides of ``scene.load``: the --unset keys removed first, then --set, then
+    ``extra``.  SceneError for a run's length given twice (--t-end and --set
+    time.t_end: one silently won)."""
+    from .scene import SceneError, parse_unset
+    if getattr(args, "t_end", None) is not None and any(
+            s.split("=", 1)[0].strip() == "time.t_end" for s in args.set):
+        raise SceneError("--t-end and --set time.t_end both give the run's length: give "
+                         "one of them")
+    return [parse_unset(u) for u in args.unset] + list(args.set) + list(extra)
+
+
+def scene_error(e, args) -> str:
+    """A SceneError's line; where it asks to drop a key the command line did not set,
+    with the --unset that does so from the command line."""
+    msg = str(e)
+    key = getattr(e, "key", None)
+    given = {s.split("=", 1)[0].strip() for s in getattr(args, "set", ())}
+    if key and "drop" in e.detail and key not in given and " " not in key and "[" not in key:
+        msg += f" (from the command line: --unset {key})"
+    return msg
 
 
 def _parser():
     p = _Parser(prog="jaxsph", description="Differentiable SPH in JAX")
-    sub = p.add_subparsers(dest="cmd", required=True)
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{run,info,calibrate,sweep}")
     r = sub.add_parser("run", help="run a scene and write HDF5 frames")
     r.add_argument("scene")
     r.add_argument("--out", help="output HDF5 file (default: [output] file, or SCENE.h5)")
     r.add_argument("--t-end", type=float, help="override time.t_end")
-    r.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a scene value (TOML syntax), repeatable")
+    add_overrides(r)
     r.add_argument("--overwrite", action="store_true", help="replace an existing output")
     r.add_argument("--quiet", action="store_true", help="no progress output")
     r.add_argument("--resume", metavar="FILE.h5",
@@ -62,8 +96,8 @@ def _parser():
                    help="check the guards and the time-step limits after every step")
     i = sub.add_parser("info", help="print the resolved scene")
     i.add_argument("scene")
-    i.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    i.add_argument("--t-end", type=float)
+    add_overrides(i)
+    i.add_argument("--t-end", type=float, help="override time.t_end")
     from inverse import cli as inverse_cli  # calibrate, sweep (the inverse package)
     inverse_cli.add_parsers(sub)
     return p
@@ -128,10 +162,18 @@ def _wall_lines(sc, kinds) -> list:
     from . import walls
     c = sc.cfg
     models = c.walls or ((walls.DEFAULT_MODEL,) if c.has_walls else ())
+    import numpy as np
     out = []
+    v_all, kind = np.asarray(sc.state.v), np.asarray(sc.state.kind)
     for k, m in enumerate(models):
+        vel = m.velocity
+        if vel == "zero":  # the model's name, not the wall's speed: say which it is
+            vk = v_all[kind == k + 1]
+            moving = len(vk) and np.any(vk != 0)
+            vel += (f" (its own, {[float(f'{a:.6g}') for a in vk[0]]})" if moving
+                    else " (its own, at rest)")
         what = (f"{m.type}" if m.type == "repulsive" else
-                f"{m.type}, pressure {m.pressure}, velocity {m.velocity}"
+                f"{m.type}, pressure {m.pressure}, velocity {vel}"
                 + (f", volume {m.volume}" if m.pressure == "adami" else ""))
         out.append(f"{m.name or 'wall'!r} {what}, {kinds.get(k + 1, 0)} particles")
     for g in c.ghosts:
@@ -237,14 +279,28 @@ def entry():
         # JAX's traceback
         print("jaxsph: interrupted (SIGINT)", file=sys.stderr)
         code = 130
+    # the command has said what it did: a Ctrl-C at exit (a second one arriving late)
+    # would only interrupt JAX's atexit clean-up with a KeyboardInterrupt traceback.
+    # Registered last, this runs first at exit (and changes nothing for a caller that
+    # goes on, as the tests calling entry() do)
+    atexit.register(_ignore_sigint)
     sys.exit(code)
+
+
+def _ignore_sigint():
+    with contextlib.suppress(ValueError):  # not the main thread
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def main(argv=None, *, exit_at_once: bool = False) -> int:
     try:
         args = _parser().parse_args(argv)
     except _UsageError as e:
-        return _err(str(e))
+        msg, prog = e.args
+        given = sys.argv[1:] if argv is None else argv
+        if "unrecognized arguments" in msg and any(a in ("--set", "--unset") for a in given):
+            msg += " (a --set value with spaces needs quotes: --set 'KEY=VALUE')"
+        return _err(f"{msg} (see {prog} --help)")
     if args.cmd in ("calibrate", "sweep"):
         from inverse import cli as inverse_cli
         return inverse_cli.main(args)
@@ -255,13 +311,12 @@ def main(argv=None, *, exit_at_once: bool = False) -> int:
         problem = output_problem(args.out, args.overwrite, sidecar=".xdmf")
         if problem:
             return _err(problem)
-    sets = list(args.set)
-    if getattr(args, "resume", None):
-        sets += _resume_frame_sets(args.resume, sets)
+    resume_sets = (_resume_frame_sets(args.resume, list(args.set))
+                   if getattr(args, "resume", None) else [])
     try:
-        sc = load(args.scene, sets, t_end=args.t_end)
+        sc = load(args.scene, scene_overrides(args, resume_sets), t_end=args.t_end)
     except SceneError as e:
-        return _err(str(e))
+        return _err(scene_error(e, args))
     if args.cmd == "info":
         print(_info(sc))
         return 0
@@ -559,6 +614,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
                  if last_frame[0] is not None else "")
         # the same --t-end and --set: without them a resume ran to the scene file's t_end
         again = "".join([f" --t-end {args.t_end!r}" if args.t_end is not None else "",
+                         *(f" --unset {shlex.quote(x)}" for x in args.unset),
                          *(f" --set {shlex.quote(x)}" for x in args.set)])
         print(f"\njaxsph: stopped by {name}{where}; {_frames(writer.n_frames)} kept in {out} "
               f"(continue with: jaxsph run {shlex.quote(args.scene)} --resume "

@@ -68,6 +68,8 @@ EFFECT_NAMES = ("gravity", "artificial_viscosity", "physical_viscosity", "energy
                 "shifting", "density_diffusion")
 KIND_NAMES = {"fluid": 0, "wall": 1}
 SHAPES = ("box", "frame", "surface")
+#: the sections of a calibration file (inverse.problem), named when one is run as a scene
+CALIBRATION_SECTIONS = ("case", "parameters", "reference", "observable", "loss", "optimizer")
 SIDE_AXES = {1: {"left": (0, 0), "right": (0, 1)},
              2: {"left": (0, 0), "right": (0, 1), "bottom": (1, 0), "top": (1, 1)},
              3: {"left": (0, 0), "right": (0, 1), "front": (1, 0), "back": (1, 1),
@@ -318,7 +320,21 @@ def parse_override(text: str):
     return keys, val
 
 
+#: the value of an override that removes its key (``jaxsph ... --unset section.key``)
+UNSET = object()
+
+
+def parse_unset(text: str):
+    """'section.key' -> (['section', 'key'], UNSET): an override that removes the key."""
+    keys = [p.strip() for p in text.strip().split(".") if p.strip()]
+    if not keys or "=" in text:
+        raise SceneError(f"--unset expects section.key (no value), got {text!r}")
+    return keys, UNSET
+
+
 def _apply_override(raw, keys, val, file):
+    """Set ``keys`` (a path of tables, [[block]] entries by index or name) to ``val``
+    in the parsed file ``raw``; :data:`UNSET` removes the key instead."""
     d = raw
     for n, k in enumerate(keys[:-1]):
         if isinstance(d, list) and not all(isinstance(b, dict) for b in d):  # a vector
@@ -339,9 +355,13 @@ def _apply_override(raw, keys, val, file):
             except (ValueError, IndexError):
                 names = [str(b["name"]) for b in d if isinstance(b, dict) and "name" in b]
                 have = f"0 to {len(d) - 1}" + (f" or a name: {', '.join(names)}" if names else "")
-                raise SceneError(f"no block {k!r} (blocks: {have})", file=file,
+                what = keys[n - 1]  # 'block' or 'ghost'
+                raise SceneError(f"no {what} {k!r} ({what}s: {have})", file=file,
                                  key=".".join(keys)) from None
             continue
+        if val is UNSET and k not in d:
+            raise SceneError("nothing to unset: the scene has no such key", file=file,
+                             key=".".join(keys))
         d = d.setdefault(k, {})
         if not isinstance(d, (dict, list)):
             raise SceneError(f"{k!r} is a value, not a table", file=file,
@@ -351,10 +371,18 @@ def _apply_override(raw, keys, val, file):
                          f"{'.'.join(keys[:-1])}=[...]", file=file, key=".".join(keys))
     if isinstance(d, list) and (keys[-1].isdigit() or any(
             isinstance(b, dict) and b.get("name") == keys[-1] for b in d)):
-        raise SceneError("cannot set a whole block", file=file, key=".".join(keys))
+        raise SceneError(f"cannot {'unset' if val is UNSET else 'set'} a whole "
+                         f"{keys[-2]}", file=file, key=".".join(keys))
     if isinstance(d, list):  # block.dx: which block?
-        raise SceneError(f"name the block: {'.'.join(keys[:-1])}.0.{keys[-1]} (its index) or "
-                         f"{'.'.join(keys[:-1])}.NAME.{keys[-1]}", file=file, key=".".join(keys))
+        raise SceneError(f"name the {keys[-2]}: {'.'.join(keys[:-1])}.0.{keys[-1]} (its "
+                         f"index) or {'.'.join(keys[:-1])}.NAME.{keys[-1]}", file=file,
+                         key=".".join(keys))
+    if val is UNSET:
+        if keys[-1] not in d:
+            raise SceneError("nothing to unset: the scene has no such key", file=file,
+                             key=".".join(keys))
+        del d[keys[-1]]
+        return
     d[keys[-1]] = val
 
 
@@ -386,6 +414,10 @@ def loads(text: str, *, file: str = "<scene>", overrides=(), t_end=None, base=No
 def _build(raw: dict, file: str) -> Scene:
     for k in raw:
         if k not in SECTIONS:
+            if k in CALIBRATION_SECTIONS:  # `jaxsph run CALIB.toml`
+                raise SceneError("unknown section in a scene file: this looks like a "
+                                 "calibration file; run it with jaxsph calibrate",
+                                 file=file, key=k)
             raise SceneError(f"unknown section{_suggest(k, SECTIONS)}", file=file, key=k)
     sc = _Table(raw.get("scene", {}), "scene", file)
     name = sc.get("name", str, Path(file).stem)
@@ -681,12 +713,20 @@ def _build(raw: dict, file: str) -> Scene:
     thin = _thin_dummy_wall(blocks, kappa, h_max, h_factor, smoothing)
     if thin:
         i, b, reach, need = thin
-        fix = f"use layers = {need}" if "layers" in blocks_raw[i] or blocks_raw[i].get(
-            "shape") == "frame" else f"make the box {need} rows of dx thick"
-        raise SceneError(f"{b.layers} rows of dummy particles (depth {b.layers * b.dx:.4g}) "
-                         f"do not fill the kernel support kappa h = {reach:.4g}: "
+        shape_i = blocks_raw[i].get("shape")
+        if shape_i == "surface":  # it ran, and the fluid leaked through the one row
+            fix = (f"a surface is one row of particles, for repulsive walls; use shape = "
+                   f"'frame' with layers = {need} (or boundary = 'repulsive')")
+        elif "layers" in blocks_raw[i] or shape_i == "frame":
+            fix = f"use layers = {need}"
+        else:
+            fix = f"make the box {need} rows of dx thick"
+        rows = "1 row" if b.layers == 1 else f"{b.layers} rows"
+        raise SceneError(f"{rows} of dummy particles (depth {b.layers * b.dx:.4g}) "
+                         f"{'does' if b.layers == 1 else 'do'} not fill the kernel support kappa h = {reach:.4g}: "
                          f"{fix}", file=file, key=f"block[{i}]" + (
-                             ".layers" if "use layers" in fix else ""))
+                             ".layers" if "use layers" in fix else
+                             ".shape" if shape_i == "surface" else ""))
     if ghosts and grad_h:
         raise SceneError("ghost walls are not implemented with grad-h terms", file=file,
                          key="ghost")
@@ -1059,6 +1099,8 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
         model = dataclasses.replace(model, name=name)
     if shape == "frame":
         rows = shape_layers
+    elif shape == "surface":  # one row (a dummy surface is refused as too thin)
+        rows = 1
     elif shape == "box" and kind != 0:  # rows across the box's thinnest axis
         rows = int(round(min(b_ - a_ for a_, b_ in zip(blo, bhi)) / dx))
     else:
@@ -1212,7 +1254,8 @@ def _check_precision(x, blocks, lo, hi, dtype, file):
     """Refuse coordinates the dtype cannot resolve: at |x| = 1e6 a float32 ulp is 0.06,
     so a lattice of dx = 0.05 there collapses onto 289 places for 400 particles, and
     each step's displacement (a few percent of dx) is rounded away.  The limit is one
-    ulp <= RESOLUTION x the finest dx (float32: |x| up to ~84,000 dx)."""
+    ulp <= RESOLUTION x the finest dx (float32: |x| up to 84,000 to 168,000 dx, as the
+    spacing steps by powers of two)."""
     dx_min = min(b.dx for b in blocks)
     big = float(max(np.max(np.abs(lo)), np.max(np.abs(hi)), np.max(np.abs(x))))
     ulp = float(np.spacing(np.asarray(big, dtype)))

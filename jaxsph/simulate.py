@@ -563,6 +563,15 @@ class Simulation:
         if why:
             raise SimulationError(why, quantity="wall_r0")
         self.t_frame, self.n_frames, self.spf = t_frame, n_frames, steps_per_frame
+        # the steps use params.dt; times, the dt re-check and messages use t_frame / spf
+        # (an output time off by params.dt's ratio to it, a violation missed or invented);
+        # checked here, before the list and the compilation (seconds), not in run()
+        dt = t_frame / steps_per_frame
+        tol = 1e-6 if jnp.asarray(params.dt).dtype == jnp.float32 else 1e-12
+        if not abs(float(params.dt) - dt) <= tol * dt:
+            raise ValueError(f"params.dt = {float(params.dt):.9g} differs from t_frame / "
+                             f"steps_per_frame = {dt:.9g}: the steps use params.dt; give "
+                             f"steps_per_frame = t_frame / dt (jaxsph.simulate.plan_steps)")
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self._cap_mult = 1.25
         self.first_step = step0
@@ -642,13 +651,6 @@ class Simulation:
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
         dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
-        # the steps use params.dt; times, the dt re-check and messages use t_frame / spf
-        # (an output time off by params.dt's ratio to it, a violation missed or invented)
-        tol = 1e-6 if jnp.asarray(self.params.dt).dtype == jnp.float32 else 1e-12
-        if not abs(float(self.params.dt) - dt) <= tol * dt:
-            raise ValueError(f"params.dt = {float(self.params.dt):.9g} differs from t_frame / "
-                             f"steps_per_frame = {dt:.9g}: the steps use params.dt; give "
-                             f"steps_per_frame = t_frame / dt (jaxsph.simulate.plan_steps)")
         step = self.first_step
         if writer and write_initial:
             writer(self._folded(self.carry.state), self.aux(self.carry.state), self.t0, step)

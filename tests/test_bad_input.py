@@ -295,7 +295,8 @@ ROWS = [
      "{scene}: block[0].layers: layers are for shape = 'frame' walls (rows of dummy "
      "particles around lo..hi); this block is a 'box' of fluid"),
     ("argument-type", ["--t-end", "abc"], None,
-     "jaxsph run: argument --t-end: invalid float value: 'abc'"),
+     "jaxsph: error: run: argument --t-end: invalid float value: 'abc' (see jaxsph run "
+     "--help)"),
 ]
 # the lead's wall rows (unknown boundary type, particles inside walls) and the
 # reference-CSV rows join this table with those features

@@ -379,13 +379,18 @@ def test_a_particle_through_a_wall_stops_the_run_with_its_index():
 
 
 @pytest.mark.parametrize("walls_text, match", [
-    (FRAME.format(layers=1, extra=""), r"block\[1\].layers: 1 rows of dummy particles"),
+    (FRAME.format(layers=1, extra=""), r"block\[1\].layers: 1 row of dummy particles \(depth 0.05\) does not fill"),
     (FRAME.format(layers=3, extra='boundary = "ghost"'),
      r"block\[1\].boundary: unknown value 'ghost'.*allowed: dummy, repulsive"),
     (FRAME.format(layers=3, extra='wall_pressure = "adamy"'),
      r"did you mean 'adami'"),
     (FRAME.format(layers=3, extra='boundary = "repulsive"\nwall_velocity = "adami"'),
      r"wall_pressure and wall_velocity are for dummy walls"),
+    # a dummy surface: one row, accepted, and the fluid leaked through it (a crossing at
+    # step 131 of the tank)
+    (FRAME.replace('shape = "frame"', 'shape = "surface"').replace("layers = {layers}\n", "")
+     .format(extra=""), r"block\[1\].shape: 1 row of dummy particles .* a surface is one "
+                        r"row of particles, for repulsive walls; use shape = 'frame'"),
     (FRAME.format(layers=3, extra='wall_volume = "cell"'),
      r"block\[1\].wall_volume: is for dummy walls with wall_pressure = 'adami'"),
     ('[[ghost]]\nside = "bottom"\nat = 0.3', r"fluid particle\(s\) inside a wall"),
