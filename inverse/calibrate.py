@@ -41,6 +41,7 @@ import numpy as np
 import optax
 
 from .forward import MODES, forward_mode
+from .programs import compile_hoisted
 from .transforms import Transform, identity
 
 __all__ = ["Fit", "StartError", "calibrate", "report", "OPTIMIZERS", "optimizer", "lbfgs",
@@ -330,7 +331,9 @@ def _objective(loss_fn, names, transforms, gradient, avals):
         objective = forward_mode(objective)
     z = {n: jax.ShapeDtypeStruct(shape, dt, weak_type=weak)
          for n, (shape, dt, weak) in zip(names, avals)}
-    return jax.jit(jax.value_and_grad(objective, has_aux=True)).lower(z).compile()
+    # the scene's arrays (state, list, reference) as arguments: as constants XLA folded
+    # the first right-hand side at compile time (inverse.programs)
+    return compile_hoisted(jax.value_and_grad(objective, has_aux=True), z)
 
 
 def clear_caches():

@@ -29,6 +29,7 @@ from . import losses, observables
 from .calibrate import OPTIMIZERS
 from .forward import MODES, pick
 from .model import make_model
+from .programs import compile_hoisted
 from .transforms import for_bounds
 
 __all__ = ["CalibrationError", "Problem", "load", "loads", "PARAM_NAMES", "read_csv"]
@@ -497,7 +498,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if unread:  # the twin would equal a run at the scene's own value
             raise CalibrationError(dependence.explain(unread, cfg), file=file,
                                    key="reference.twin")
-        ref, flags = jax.jit(predict)({**theta0, **truth})
+        # (compile_hoisted: the scene's arrays as arguments, not folded constants)
+        ref, flags = compile_hoisted(predict, {**theta0, **truth})({**theta0, **truth})
         if int(flags):
             raise CalibrationError(f"the twin run tripped guard flags {int(flags)} "
                                    f"({describe_flags(int(flags), cfg)}): its reference would be "

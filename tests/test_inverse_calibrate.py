@@ -918,3 +918,28 @@ def test_a_sweep_spec_that_drops_or_repeats_members_is_refused(spec, message):
     from inverse import sweep
     with pytest.raises(sweep.SweepError, match=message):
         sweep.parse_param(spec)
+
+
+def test_compile_hoisted_passes_the_closed_over_arrays_as_arguments():
+    """inverse.programs: a function's closed-over arrays become arguments of the compiled
+    program (a fit's state and reference were folded as constants: 1.4 to 2.6 s of XLA
+    constant folding per program for the Sod tube's first summation density).  The
+    result is jit's; the same program run with other arrays follows them, which a folded
+    constant would not."""
+    import jax
+    import jax.numpy as jnp
+
+    from inverse.programs import Hoisted, compile_hoisted
+    data = jnp.linspace(0.0, 1.0, 1000)
+
+    def f(z):
+        return jnp.sum(jnp.sin(data) * z), {"top": jnp.max(data) + z}
+
+    h = compile_hoisted(f, 2.0)
+    got, want = h(3.0), jax.jit(f)(3.0)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-6)
+    np.testing.assert_allclose(got[1]["top"], want[1]["top"], rtol=1e-6)
+    assert [np.shape(a) for a in h.arrays] == [(1000,)]
+    other = Hoisted(h.compiled, [2.0 * data])(3.0)
+    np.testing.assert_allclose(other[0], jnp.sum(jnp.sin(2.0 * data) * 3.0), rtol=1e-6)
+    np.testing.assert_allclose(other[1]["top"], 5.0, rtol=1e-6)
