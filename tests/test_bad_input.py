@@ -668,3 +668,70 @@ def test_a_simulation_checkpoint_resumes_bit_for_bit():
     resumed = Simulation(sc.cfg, first.carry.state, sc.params, n_frames=1, resume=ck,
                          step0=ck["step"], **kw).run()
     np.testing.assert_array_equal(np.asarray(resumed.x), np.asarray(straight.x))
+
+
+DAM = os.path.join(ROOT, "cases", "dam_break_2d.toml")
+TANK = os.path.join(ROOT, "cases", "hydrostatic_tank_2d.toml")
+
+
+@pytest.mark.parametrize("argv,message", [
+    # a file's key beside a given one with no effect: the refusal names the --unset
+    (["info", DAM, "--set", "time.dt=5e-5"],
+     "time.cfl: cfl scales the automatic time step (dt = cfl x the smallest limit); with "
+     "dt = 5e-05 given it has no effect: drop one of the two (from the command line: "
+     "--unset time.cfl)"),
+    (["info", DAM, "--unset", "time.nothing"],
+     "time.nothing: nothing to unset: the scene has no such key"),
+    (["info", DAM, "--unset", "time.cfl=1"], "--unset expects section.key (no value)"),
+    (["info", DAM, "--t-end", "0.1", "--set", "time.t_end=0.2"],
+     "--t-end and --set time.t_end both give the run's length: give one of them"),
+    ([], "jaxsph: error: the following arguments are required: {run,info,calibrate,sweep} "
+         "(see jaxsph --help)"),
+    (["info"], "jaxsph: error: info: the following arguments are required: scene (see "
+               "jaxsph info --help)"),
+    (["info", DAM, "--set", "sph.kernel=quintic", "spline"],
+     "unrecognized arguments: spline (a --set value with spaces needs quotes"),
+    (["info", os.path.join(ROOT, "cases", "calibrate_sod_twin.toml")],
+     "case: unknown section in a scene file: this looks like a calibration file; run it "
+     "with jaxsph calibrate"),
+], ids=["unset-hint", "unset-missing", "unset-value", "t-end-twice", "no-command",
+        "no-scene", "unquoted-set", "calibration-file"])
+def test_command_line_mistakes_get_one_line_that_says_what_to_do(capsys, argv, message):
+    """User walk-through (12-24): --set could not remove a key (so '--set time.dt=...'
+    was refused on 13 of 16 case files, with advice the command line could not follow);
+    --t-end silently beat --set time.t_end; usage errors read 'jaxsph: error: jaxsph:
+    ... cmd'; a calibration file run as a scene said only 'unknown section'."""
+    assert message in _one_error_line(capsys, main(argv))
+
+
+def test_unset_then_set_replaces_a_files_key(capsys):
+    """--unset time.cfl --set time.dt=5e-5: the run takes the given dt (the file's cfl
+    excluded it)."""
+    assert main(["info", DAM, "--unset", "time.cfl", "--set", "time.dt=5e-5"]) == 0
+    out = capsys.readouterr().out
+    assert "dt 5e-05" in out, out
+
+
+def test_info_says_whose_velocity_a_zero_wall_velocity_is(capsys):
+    """wall_velocity = 'zero' is the model (the wall's own velocity in the viscous term),
+    not the wall's speed: info printed 'velocity zero' for a moving wall."""
+    assert main(["info", TANK, "--set", "block.tank.velocity=[1.0, 0.0]"]) == 0
+    assert "velocity zero (its own, [1.0, 0.0])" in capsys.readouterr().out
+    assert main(["info", TANK]) == 0
+    assert "velocity zero (its own, at rest)" in capsys.readouterr().out
+
+
+def test_a_simulation_checks_its_dt_before_compiling():
+    """params.dt off t_frame / steps_per_frame is refused by the constructor (it was
+    refused by run(), after seconds of neighbour allocation and compilation)."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxsph.simulate import Simulation
+    sc = _tg_small()
+    params = dataclasses.replace(sc.params, dt=jnp.asarray(2 * float(sc.params.dt),
+                                                           jnp.float32))
+    with pytest.raises(ValueError, match="differs from t_frame / steps_per_frame"):
+        Simulation(sc.cfg, sc.state, params, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                   steps_per_frame=sc.steps_per_frame, log=lambda m: None)
