@@ -430,6 +430,24 @@ def _apply(opt, g, state, z, value, value_fn):
     return optax.apply_updates(z, updates), state
 
 
+def _at_bound(v: float, bounds, history, name) -> bool:
+    """Whether ``v`` is within 1e-3 of the bounded interval's width of a bound (with one
+    bound: 1e-3 of its size, or of the start's distance from it where that is larger;
+    the start is ``history[0]``).  An absolute 1e-3 * max(1, |b|) called mu = 0.0015
+    'at its bound' 0.001."""
+    lo, hi = bounds
+    ends = [b for b in (lo, hi) if b is not None and math.isfinite(b)]
+    if not ends:
+        return False
+    if len(ends) == 2:
+        tol = 1e-3 * (hi - lo)
+    else:
+        start = history[0].get(name) if history else None
+        far = abs(start - ends[0]) if start is not None else 0.0
+        tol = 1e-3 * max(abs(ends[0]), far)
+    return any(abs(v - b) <= tol for b in ends)
+
+
 def report(fit: Fit, *, reference: dict | None = None, bounds: dict | None = None) -> str:
     """A table of the fitted values (with the reference, e.g. a twin's truth)."""
     if not fit.history and fit.reason == "flags":  # nothing was fitted: no row is a fit
@@ -445,12 +463,8 @@ def report(fit: Fit, *, reference: dict | None = None, bounds: dict | None = Non
             # relative error; against a truth of 0, the absolute error
             row += (f" {r:>12.6g} {abs(v - r) / abs(r):>8.2%}" if r else
                     f" {r:>12.6g} {abs(v):>8.2g} (absolute)")
-        if bounds and n in bounds:
-            lo, hi = bounds[n]
-            near = [b for b in (lo, hi) if b is not None and math.isfinite(b)
-                    and abs(v - b) <= 1e-3 * max(1, abs(b))]
-            if near:
-                row += "  (at its bound)"
+        if bounds and n in bounds and _at_bound(v, bounds[n], fit.history, n):
+            row += "  (at its bound)"
         lines.append(row)
     at = (f" (the lowest, at iteration {fit.best_iteration})"
           if fit.best_iteration != fit.iterations else "")

@@ -88,10 +88,11 @@ def _calibrate(args) -> int:
     history_problem = functools.partial(output_problem, overwrite=args.overwrite,
                                         names=HISTORY_NAMES, what="JSON or HDF5")
     default = os.path.splitext(os.path.basename(args.calibration))[0] + "_history.json"
-    early = args.history or _file_history(args.calibration) or default
+    from_file = None if args.history else _file_history(args.calibration)
+    early = args.history or from_file or default
     why = history_problem(early)  # before the twin reference runs (minutes, for a dam break)
-    if why:
-        return _err(why)
+    if why:  # a path the file gives: named as the file's key
+        return _err(f"{args.calibration}: output.history: {why}" if from_file else why)
     from jaxsph.scene import SceneError, parse_unset
     try:
         unsets = [parse_unset(u) for u in args.unset]
@@ -205,7 +206,7 @@ def _sweep(args) -> int:
     if why:
         return _err(why)
     m = len(next(iter(values.values())))
-    header = (lambda spf: f"jaxsph: sweep {sc.name}: {m} members x {sc.n_particles} "  # noqa: E731
+    header = (lambda spf: f"jaxsph: sweep {sc.name}: {m} member{'s' if m != 1 else ''} x {sc.n_particles} "  # noqa: E731
               f"particles, {sc.n_frames} frames x {spf} steps -> {out}")
     # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
     # are written (a second signal abandons it at once)
@@ -224,7 +225,7 @@ def _sweep(args) -> int:
     if advice:
         log(f"jaxsph: {advice}")
     grown = f", grown {r.reallocations} time(s)" if r.reallocations else ""
-    log(f"jaxsph: {m} members on {r.devices} device(s), {r.member_batch} per vmapped batch, "
+    log(f"jaxsph: {m} member{'s' if m != 1 else ''} on {r.devices} device(s), {r.member_batch} per vmapped batch, "
         f"neighbour capacity {r.capacity}{grown}: compile {r.compile_s:.2f} s, "
         f"run {r.run_s:.2f} s -> {out}")
     if stops:

@@ -97,7 +97,9 @@ def read_csv(path, columns=None, file=None, key="reference.csv"):
     """Numeric columns of a CSV file whose comment lines start with '#'; the first
     non-comment line is the header."""
     try:
-        lines = [ln for ln in Path(path).read_text().splitlines()
+        # utf-8-sig: a spreadsheet's export starts with a byte-order mark, which read as
+        # part of the first column's name ('\ufeffT')
+        lines = [ln for ln in Path(path).read_text(encoding="utf-8-sig").splitlines()
                  if ln.strip() and not ln.lstrip().startswith("#")]
     except FileNotFoundError:
         raise CalibrationError(f"no such reference file {str(path)!r}", file=file,
@@ -119,14 +121,19 @@ def read_csv(path, columns=None, file=None, key="reference.csv"):
     if twice:
         raise CalibrationError(f"{path}: column {twice[0]!r} is named twice in the header",
                                file=file, key=key)
-    try:
-        data = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
-    except ValueError as e:
-        raise CalibrationError(f"{path}: not a numeric CSV table ({e})", file=file,
-                               key=key) from None
-    if data.ndim != 2 or data.shape[1] != len(header):
-        raise CalibrationError(f"{path}: rows of different lengths, or not as many values "
-                               f"as the header's {len(header)} columns", file=file, key=key)
+    rows = []
+    for r, ln in enumerate(lines[1:], 1):
+        cells = ln.split(",")
+        if len(cells) != len(header):  # np.array raised on the ragged table first
+            raise CalibrationError(f"{path}: data row {r} has {len(cells)} values, the "
+                                   f"header {len(header)} columns: {ln.strip()!r}",
+                                   file=file, key=key)
+        try:
+            rows.append([float(v) for v in cells])
+        except ValueError as e:
+            raise CalibrationError(f"{path}: data row {r} is not numeric ({e}): "
+                                   f"{ln.strip()!r}", file=file, key=key) from None
+    data = np.array(rows)
     bad = np.argwhere(~np.isfinite(data))
     if bad.size:
         r, c = bad[0]
@@ -491,6 +498,13 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             why = k in PARAM_DOMAINS and eos.domain_error(cfg.eos, k, truth[k])
             if not why:  # h_factor: the cut-off and (variable h) the walls; wall_r0
                 why = model.scene.value_problem(k, float(truth[k]))
+            if not why and k in bounds:  # the fit could never reach it
+                lo, hi = bounds[k]
+                if (lo is not None and truth[k] < lo) or (hi is not None and truth[k] > hi):
+                    why = (f"{truth[k]:g} is outside the fit's bounds for {k} "
+                           f"[{'-inf' if lo is None else f'{lo:g}'}, "
+                           f"{'inf' if hi is None else f'{hi:g}'}]: the fit could never "
+                           f"reach the truth")
             if why:
                 raise CalibrationError(why, file=file, key=f"reference.twin.{k}")
         unread = dependence.not_read([k for k in truth if k not in theta0], cfg, st0, prm0,
@@ -525,7 +539,15 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                 raise CalibrationError(f"give the {side} state as [rho, u, p], got {v!r}",
                                        file=file, key=f"{key}.{side}")
             sides.append(tuple(_number(c, file, f"{key}.{side}") for c in v))
-        gam = _number(rs.get("gamma", 1.4), file, f"{key}.gamma")
+        # the scene's gamma by default (1.4 where the EOS has none); a given one must be it
+        gas = cfg.eos == "gamma_law"
+        scene_gam = float(prm0.gamma) if gas else 1.4
+        gam = _number(rs.get("gamma", scene_gam), file, f"{key}.gamma")
+        if gas and abs(gam - scene_gam) > 1e-6 * scene_gam:
+            raise CalibrationError(f"gamma = {gam:g}, but the scene's gas has gamma = "
+                                   f"{scene_gam:g}: the exact solution would be another "
+                                   f"gas's (drop gamma here: it defaults to the scene's)",
+                                   file=file, key=f"{key}.gamma")
         x0 = _number(rs.get("x0", 0.0), file, f"{key}.x0")
         xf = np.asarray(st0.x)[fluid, 0]
         if not xf.min() < x0 < xf.max():  # one state everywhere: no Riemann problem
@@ -536,6 +558,19 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             sol = riemann_sample(*sides, coords_ref[:, 0], model.scene.t_end, gamma=gam, x0=x0)
         except ValueError as e:  # e.g. rho or p <= 0, gamma <= 1
             raise CalibrationError(str(e), file=file, key=key) from None
+        if gas:  # the states must be the scene's own: else it is another problem's solution
+            rho_f = np.asarray(st0.rho)[fluid]
+            u_f = np.asarray(st0.v)[fluid, 0]
+            p_f = (scene_gam - 1.0) * rho_f * np.asarray(st0.u)[fluid]
+            for side, given, part in (("left", sides[0], xf < x0), ("right", sides[1], xf > x0)):
+                have = tuple(float(np.median(a[part])) for a in (rho_f, u_f, p_f))
+                scale = max(abs(c) for c in have + given)
+                if not np.allclose(given, have, rtol=1e-3, atol=1e-3 * scale):
+                    raise CalibrationError(
+                        f"the {side} state [rho, u, p] = {list(given)} is not the scene's "
+                        f"{[float(f'{c:.6g}') for c in have]} (its fluid {side} of x0 = "
+                        f"{x0:g}): the exact solution would be another problem's",
+                        file=file, key=f"{key}.{side}")
         names = {"rho": "rho", "vx": "u", "p": "p", "u": "e"}
         try:
             values_ref = np.concatenate([sol[names[f]] for f in fields])
@@ -635,7 +670,15 @@ def _perturbation(spec, coords, fluid, cfg, st0, file, key):
         raise CalibrationError(f"perturb.shape: {e}", file=file, key=key) from None
     if target.ndim == 1:
         arr = arr[:, 0]
-    arr = arr * (fluid[:, None] if arr.ndim == 2 else fluid)
+    with np.errstate(invalid="ignore"):  # NaN * 0 at a wall particle is NaN: masked below
+        arr = np.where(fluid[:, None] if arr.ndim == 2 else fluid, arr, 0.0)
+    bad = ~np.isfinite(arr).reshape(len(arr), -1).all(-1)
+    if np.any(bad):  # it was blamed on the twin run's guard ('non-finite value')
+        i = int(np.flatnonzero(bad)[0])
+        at = ", ".join(f"{n} = {c[i]:.6g}" for n, c in coords.items())
+        raise CalibrationError(f"not finite at {int(np.sum(bad))} fluid particle(s), the "
+                               f"first at {at}: {shape!r}", file=file,
+                               key=f"{key}.perturb.shape")
     return fld, jnp.asarray(arr, target.dtype)
 
 

@@ -44,7 +44,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxsph import dependence, eos, initial, neighbours, simulate, timestep, walls
 from jaxsph.cli import format_duration
-from jaxsph.simulate import OVERFLOW, NONFINITE, SKIN
+from jaxsph.simulate import CROSSING, OVERFLOW, NONFINITE, SKIN
 from jaxsph.state import beyond_dtype, domain_error
 
 from . import observables
@@ -593,7 +593,9 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         flags |= f
         # fmax: a member gone non-finite keeps the ratio it had (NaN would hide it)
         dt_ratio = np.fmax(dt_ratio, np.asarray(ratio, float)[:m])
-        wall |= w
+        # the frame's end state, and the steps' own guard: a particle that crossed a
+        # wall and came back out by the frame's end was flagged CROSSING but not here
+        wall |= w | ((f & CROSSING) != 0)
         summary = s
         if keep_frames:
             frames.append(take(carry))

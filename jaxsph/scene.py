@@ -188,6 +188,8 @@ class Scene:
     name: str = ""
     max_neighbour_growth: float | None = None  # [guards]; None: the EOS's default
     recipe: Any = None  # jaxsph.initial.Recipe: how the state follows from the constants
+    #: (distance, which wall) of the first fluid row from the nearest repulsive wall
+    wall_gap: tuple | None = None
 
     def h_factor_problem(self, h_factor: float) -> str | None:
         """Why this scene cannot run with ``h_factor`` (a sweep member, a fit's start or
@@ -216,14 +218,22 @@ class Scene:
         """Why this scene cannot run with the constant ``name`` at ``value`` (a sweep
         member, a fit's start, bounds or twin), or None: h_factor as its file would refuse
         it (:meth:`h_factor_problem`), or a repulsive wall_r0 beyond kappa h_max, past
-        which the neighbour list has no pairs.  (An r0 past the first fluid row, which the
-        file refuses too, is left to run: it kicks the row off the wall, which the run's
-        guards report; a sweep may study that.)"""
+        which the neighbour list has no pairs, or past the first fluid row, as the file
+        refuses it: the force kicks the row off the wall at the first step.  (That was
+        left to the run's guards, which did not report it: a swept r0 of 1.5x the gap
+        ran with a kinetic energy 1,100x its neighbour's and no flag.)"""
         if name == "h_factor":
             return self.h_factor_problem(value)
         if name == "wall_r0":
             from .simulate import check_wall_r0
-            return check_wall_r0(value, self.cfg)
+            why = check_wall_r0(value, self.cfg)
+            if why is None and self.wall_gap is not None:
+                gap, where = self.wall_gap
+                if value > gap * (1 + 1e-6):
+                    why = (f"wall_r0 = {value:g} reaches past the first fluid row, {gap:g} "
+                           f"from {where}: the force would kick it off the wall at the "
+                           f"first step; give wall_r0 <= {gap:g}")
+            return why
         return None
 
     def initial_state(self, params=None):
@@ -605,6 +615,7 @@ def _build(raw: dict, file: str) -> Scene:
     repulsive = bool(rep_blocks) or any(g.repulsive for g in ghosts)
     rep_t = _Table(raw.get("repulsion", {}), "repulsion", file)
     powers = (12, 4)
+    wall_gap = None  # (first fluid row's distance from a repulsive wall, which wall)
     if repulsive:
         fl = np.concatenate([b.x for b in fluid_blocks])
         g_h = (float(np.linalg.norm(gravity)) * float(np.ptp(fl[:, -1])) if gravity else 0.0)
@@ -631,6 +642,7 @@ def _build(raw: dict, file: str) -> Scene:
             if d is not None:
                 gaps.append((d, f"the particles of block[{i}] ({blocks[i].name!r})"))
         gap, where = min(gaps) if gaps else (None, "")
+        wall_gap = (gap, where) if gap is not None else None
         r0 = rep_t.get("r0", float, dx_ref if gap is None else min(dx_ref, gap), positive=True)
         if rep_blocks and r0 > kappa * h_max * (1 + 1e-9):  # (a ghost plane needs no list)
             raise rep_t.err("r0", f"{r0:g} is beyond the kernel support kappa h_max = "
@@ -748,6 +760,7 @@ def _build(raw: dict, file: str) -> Scene:
     scene.cfg = scene.cfg.replace(density_range=density_range, tile_slots=tile_slots,
                                   diffusion_form=diffusion_form)
     scene.max_neighbour_growth = growth
+    scene.wall_gap = wall_gap
     return scene
 
 

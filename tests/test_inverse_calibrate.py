@@ -493,6 +493,13 @@ def test_nonsense_outside_the_table_is_refused(tmp_path, capsys):
                         initial_loss=1.0, history=[], compile_s=0.0, run_s=0.0)
     assert "(at its bound)" not in calibrate.report(fit, bounds={"a": (0.05, math.inf)})
     assert "(at its bound)" in calibrate.report(fit, bounds={"a": (0.05, 0.5)})
+    # small constants: 1.5e-3 is not at a bound of 1e-3 (an absolute 1e-3 said it was),
+    # nor 5e-4 in [1e-4, 1e-2]; 1.00001e-3 is
+    for v, b in ((1.5e-3, (1e-3, 0.1)), (5e-4, (1e-4, 1e-2)), (1.5e-3, (1e-3, None))):
+        small = dataclasses.replace(fit, theta={"mu": v}, history=[{"mu": 0.01}])
+        assert "(at its bound)" not in calibrate.report(small, bounds={"mu": b}), (v, b)
+    small = dataclasses.replace(fit, theta={"mu": 1.00001e-3}, history=[{"mu": 0.01}])
+    assert "(at its bound)" in calibrate.report(small, bounds={"mu": (1e-3, None)})
     with pytest.raises(calibrate.StartError, match="5.0 is outside its bounds"):
         calibrate.calibrate(lambda th: ((th["a"] - 0.5) ** 2, jnp.zeros((), jnp.uint8)),
                             {"a": 5.0}, transforms={"a": transforms.bounded(0.0, 1.0)},
@@ -561,7 +568,8 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
     g.write_text(f.read_text() + f'[output]\nhistory = "{earlier}"\n[loss]\ntype = "l3"\n')
     rc, _, err = jaxsph_main(capsys, "calibrate", str(g))
     assert rc == 2 and err.splitlines() == [
-        f"jaxsph: error: {earlier}: output file exists; pass --overwrite to replace it"]
+        f"jaxsph: error: {g}: output.history: {earlier}: output file exists; pass "
+        f"--overwrite to replace it"]
     rc, _, err = jaxsph_main(capsys, "calibrate", str(f), "--t-end", "0.001", "--iterations",
                              "0", "--history", str(earlier), "--overwrite")
     assert rc == 0, err
@@ -703,6 +711,49 @@ def test_a_riemann_x0_outside_the_fluid_is_refused(tmp_path, capsys):
     f.write_text(text.replace("gamma = 1.4, x0 = 0.0 }", "gamma = 1.4, x0 = 5.0 }"))
     rc, _, err = jaxsph_main(capsys, "calibrate", str(f))
     assert rc == 2 and "reference.riemann.x0: x0 = 5 is not inside the fluid" in err, err
+
+
+@pytest.mark.parametrize("old,new,sets,message", [
+    ("gamma = 1.4, x0", "gamma = 1.67, x0", [],
+     "reference.riemann.gamma: gamma = 1.67, but the scene's gas has gamma = 1.4"),
+    ("left = [1.0, 0.0, 1.0]", "left = [2.0, 0.0, 3.0]", [],
+     "reference.riemann.left: the left state [rho, u, p] = [2.0, 0.0, 3.0] is not the "
+     "scene's [1.0, 0.0, 1.0] (its fluid left of x0 = 0)"),
+    ("right = [0.125, 0.0, 0.1]", "right = [0.125, 0.5, 0.1]", [],
+     "reference.riemann.right: the right state [rho, u, p] = [0.125, 0.5, 0.1] is not"),
+    # the scene's gas changed, the file's gamma left as it was
+    ("", "", ["--set", "eos.gamma=1.6667"],
+     "reference.riemann.gamma: gamma = 1.4, but the scene's gas has gamma = 1.6667"),
+], ids=["gamma", "left", "right", "scene-gamma"])
+def test_a_riemann_reference_of_another_problem_is_refused(tmp_path, capsys, old, new,
+                                                           sets, message):
+    """The exact solution's states and gamma were never compared with the scene's: a
+    reference for gamma 1.67, or for a left state rho 2, p 3, fitted the Sod tube with
+    exit 0 (an audit, 12-24)."""
+    case = os.path.join(ROOT, "cases", "calibrate_sod_riemann.toml")
+    text = open(case).read().replace('file = "sod_shock_tube_1d.toml"',
+                                     f'file = "{ROOT}/cases/sod_shock_tube_1d.toml"')
+    assert old in text
+    f = tmp_path / "c.toml"
+    f.write_text(text.replace(old, new) if old else text)
+    rc, _, err = jaxsph_main(capsys, "calibrate", str(f), *sets)
+    assert rc == 2 and message in err, err
+
+
+def test_a_riemann_gamma_defaults_to_the_scenes():
+    """Without gamma the exact solution takes the scene's (it took 1.4 whatever the gas):
+    the reference of a gamma = 5/3 tube is that gas's solution."""
+    from jaxsph.exact import sample
+    case = os.path.join(ROOT, "cases", "calibrate_sod_riemann.toml")
+    raw = open(case).read()
+    text = raw.replace('file = "sod_shock_tube_1d.toml"',
+                       f'file = "{ROOT}/cases/sod_shock_tube_1d.toml"').replace(
+        "gamma = 1.4, x0", "x0")
+    pb = problem.loads(text, file="c.toml", base=ROOT, sets=["eos.gamma=1.6666667"] + TINY_SOD)
+    x = np.linspace(-0.4, 0.4, 161)
+    sol = sample((1.0, 0.0, 1.0), (0.125, 0.0, 0.1), x, 0.2, gamma=1.6666667, x0=0.0)
+    np.testing.assert_allclose(pb.reference, np.concatenate([sol["rho"], sol["u"]]),
+                               rtol=1e-6)
 
 
 def test_a_twin_that_outruns_the_skin_is_refused_with_what_to_change(tmp_path, capsys):
@@ -943,3 +994,37 @@ def test_compile_hoisted_passes_the_closed_over_arrays_as_arguments():
     other = Hoisted(h.compiled, [2.0 * data])(3.0)
     np.testing.assert_allclose(other[0], jnp.sum(jnp.sin(2.0 * data) * 3.0), rtol=1e-6)
     np.testing.assert_allclose(other[1]["top"], 5.0, rtol=1e-6)
+
+
+def test_a_twin_past_the_bounds_a_shape_that_is_not_finite_and_ragged_csvs_are_named(
+        tmp_path):
+    """An audit (12-24): a twin outside the fit's own bounds was fitted (it can never be
+    reached); a perturbation shape log(x - 2) was blamed on the twin run ('non-finite
+    value'); a short CSV row gave numpy's 'inhomogeneous shape' message, naming no row;
+    a spreadsheet's byte-order mark read as part of the first column's name."""
+    from inverse.problem import CalibrationError
+    with pytest.raises(CalibrationError, match=r"reference.twin.alpha: 5 is outside the "
+                                               r"fit's bounds for alpha \[0.05, 4\]"):
+        problem.load(TWIN, {"case.set": TINY_SOD, "case.t_end": 0.03,
+                            "reference.twin": {"alpha": 5.0, "beta": 1.4}})
+    tg = os.path.join(ROOT, "cases", "calibrate_tg_initial_velocity.toml")
+    text = open(tg).read()
+    assert 'shape = ["0", "sin(2*pi*x)"]' in text
+    text = text.replace('shape = ["0", "sin(2*pi*x)"]', 'shape = ["0", "log(x - 0.5)"]')
+    with pytest.raises(CalibrationError, match=r"parameters.A.perturb.shape: not finite at "
+                                               r"\d+ fluid particle\(s\), the first at x = "):
+        problem.loads(text, file="c.toml", base=os.path.join(ROOT, "cases"))
+    ragged = tmp_path / "ragged.csv"
+    ragged.write_text("# a probe\nT,Z\n0.1,1.0\n0.2\n")
+    with pytest.raises(CalibrationError, match=r"data row 2 has 1 values, the header 2 "
+                                               r"columns: '0.2'"):
+        problem.read_csv(ragged)
+    words = tmp_path / "words.csv"
+    words.write_text("T,Z\n0.1,one\n")
+    with pytest.raises(CalibrationError, match=r"data row 1 is not numeric"):
+        problem.read_csv(words)
+    bom = tmp_path / "bom.csv"
+    bom.write_text("\ufeffT,Z\n0.1,1.0\n0.2,2.0\n", encoding="utf-8")
+    t, z = problem.read_csv(bom, ["T", "Z"])
+    np.testing.assert_array_equal(t, [0.1, 0.2])
+    np.testing.assert_array_equal(z, [1.0, 2.0])

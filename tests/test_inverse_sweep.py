@@ -621,6 +621,10 @@ def test_each_member_is_dated_where_a_single_run_stops():
             sim.run()
         assert r.first_bad[i] == e.value.step
         assert f"from step {e.value.step} (t = {e.value.time:.6g}): " in sweep.member_flags(r, i)
+    # the steps' CROSSING guard counts as a wall crossing (the frame-end test alone missed
+    # a particle that had left the wall's box again by then)
+    from jaxsph.simulate import CROSSING
+    assert np.all(r.wall_crossing >= ((r.flags & CROSSING) != 0)) and r.wall_crossing.all()
 
 
 def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
@@ -646,3 +650,23 @@ def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
         dt = float(f["time"][-1]) / 30
         assert t[1] == pytest.approx(step[1] * dt, rel=1e-6)  # dt in float32
     assert table.splitlines()[1].endswith("ok")
+
+
+def test_a_wall_r0_past_the_first_fluid_row_is_refused_as_the_scene_file_refuses_it():
+    """A repulsive floor 0.025 below the first fluid row: a member r0 of 0.03 would kick
+    the row off the wall at the first step, as the scene file's check says. It ran (an
+    audit: a swept r0 of 1.5x the gap, kinetic energy 1,100x the other member's, no
+    flag); a fit's bound or twin there is refused the same way (Scene.value_problem)."""
+    import sys
+    sys.path.insert(0, os.path.dirname(__file__))
+    from test_walls import REPULSIVE_FLOOR, TANK
+
+    from jaxsph.scene import loads
+    sc = loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR), file="walls.toml")
+    assert sc.value_problem("wall_r0", 0.025) is None
+    why = sc.value_problem("wall_r0", 0.03)
+    assert why and "reaches past the first fluid row, 0.025 from the particles of " \
+                   "block[1]" in why, why
+    with pytest.raises(sweep.SweepError, match=r"wall_r0 = 0.03 reaches past the first "
+                                               r"fluid row"):
+        sweep.run_sweep(sc, {"wall_r0": np.array([0.02, 0.03])}, keep_frames=False)

@@ -649,7 +649,8 @@ def test_a_wall_r0_past_the_lists_reach_is_refused_in_sweeps_and_flagged_in_runs
     from inverse import sweep
     from jaxsph.simulate import H_RANGE, make_rollout
     sc = loads(TANK.format(effects="", vy=0.0, walls=REPULSIVE_FLOOR), file="walls.toml")
-    assert sc.value_problem("wall_r0", 0.13) is None
+    assert sc.value_problem("wall_r0", 0.025) is None  # the gap to the first row
+    assert "reaches past the first fluid row" in sc.value_problem("wall_r0", 0.13)
     with pytest.raises(sweep.SweepError, match=r"--param wall_r0 0.3 is beyond the kernel "
                                                r"support kappa h_max = 0.13"):
         sweep.run_sweep(sc, {"wall_r0": np.array([0.02, 0.3])}, keep_frames=False)
