@@ -539,11 +539,16 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                 raise CalibrationError(f"give the {side} state as [rho, u, p], got {v!r}",
                                        file=file, key=f"{key}.{side}")
             sides.append(tuple(_number(c, file, f"{key}.{side}") for c in v))
-        # the scene's gamma by default (1.4 where the EOS has none); a given one must be it
+        # the scene's gamma by default (1.4 where the EOS has none); a given one must be
+        # it, unless gamma is fitted (then the scene's is only the start: give the truth)
         gas = cfg.eos == "gamma_law"
         scene_gam = float(prm0.gamma) if gas else 1.4
+        if gas and "gamma" in theta0 and "gamma" not in rs:
+            raise CalibrationError("gamma is fitted, so the scene's gamma is only its start: "
+                                   "give the exact solution's gamma here", file=file,
+                                   key=f"{key}.gamma")
         gam = _number(rs.get("gamma", scene_gam), file, f"{key}.gamma")
-        if gas and abs(gam - scene_gam) > 1e-6 * scene_gam:
+        if gas and "gamma" not in theta0 and abs(gam - scene_gam) > 1e-6 * scene_gam:
             raise CalibrationError(f"gamma = {gam:g}, but the scene's gas has gamma = "
                                    f"{scene_gam:g}: the exact solution would be another "
                                    f"gas's (drop gamma here: it defaults to the scene's)",
@@ -559,18 +564,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         except ValueError as e:  # e.g. rho or p <= 0, gamma <= 1
             raise CalibrationError(str(e), file=file, key=key) from None
         if gas:  # the states must be the scene's own: else it is another problem's solution
-            rho_f = np.asarray(st0.rho)[fluid]
-            u_f = np.asarray(st0.v)[fluid, 0]
-            p_f = (scene_gam - 1.0) * rho_f * np.asarray(st0.u)[fluid]
-            for side, given, part in (("left", sides[0], xf < x0), ("right", sides[1], xf > x0)):
-                have = tuple(float(np.median(a[part])) for a in (rho_f, u_f, p_f))
-                scale = max(abs(c) for c in have + given)
-                if not np.allclose(given, have, rtol=1e-3, atol=1e-3 * scale):
-                    raise CalibrationError(
-                        f"the {side} state [rho, u, p] = {list(given)} is not the scene's "
-                        f"{[float(f'{c:.6g}') for c in have]} (its fluid {side} of x0 = "
-                        f"{x0:g}): the exact solution would be another problem's",
-                        file=file, key=f"{key}.{side}")
+            _check_riemann_states(sides, x0, scene_gam, st0, fluid, cfg, file, key)
         names = {"rho": "rho", "vx": "u", "p": "p", "u": "e"}
         try:
             values_ref = np.concatenate([sol[names[f]] for f in fields])
@@ -648,6 +642,34 @@ def _gradient_mode(raw, g, file) -> str:
     if mode is None:
         mode = "reverse" if named else pick(len(raw.get("parameters") or {}))
     return mode
+
+
+def _check_riemann_states(sides, x0, gamma, st0, fluid, cfg, file, key):
+    """CalibrationError unless every fluid particle farther than 2 kappa h_max from x0
+    holds its side's [rho, u, p] (``sides``): rho and p to 1e-3 of their own size, u to
+    1e-3 of the side's sound speed sqrt(gamma p / rho).  (A median per side let a wrong
+    x0 pass, and one tolerance for all three let p = 1000 hide rho 1.9 for 1.)"""
+    from jaxsph.kernels import get as get_kernel
+    xf = np.asarray(st0.x)[fluid, 0]
+    rho = np.asarray(st0.rho)[fluid]
+    have = np.stack([rho, np.asarray(st0.v)[fluid, 0],
+                     (gamma - 1.0) * rho * np.asarray(st0.u)[fluid]], -1)
+    margin = 2.0 * get_kernel(cfg.kernel).kappa * cfg.h_max
+    for side, given, part in (("left", sides[0], xf < x0 - margin),
+                              ("right", sides[1], xf > x0 + margin)):
+        g = np.asarray(given, float)
+        c = np.sqrt(gamma * abs(g[2]) / max(abs(g[0]), 1e-300))
+        tol = 1e-3 * np.array([abs(g[0]), c, abs(g[2])])
+        off = np.any(np.abs(have[part] - g) > tol, axis=-1)
+        if np.any(off):
+            i = int(np.flatnonzero(off)[0])
+            at = [float(f"{v:.6g}") for v in have[part][i]]
+            raise CalibrationError(
+                f"the {side} state [rho, u, p] = {list(given)} is not the scene's: "
+                f"{int(np.sum(off))} of its {int(np.sum(part))} fluid particles {side} of "
+                f"x0 = {x0:g} (beyond 2 kappa h_max = {margin:.4g}) differ, the first "
+                f"at x = {xf[part][i]:.6g} with {at}: the exact solution would be another "
+                f"problem's", file=file, key=f"{key}.{side}")
 
 
 def _perturbation(spec, coords, fluid, cfg, st0, file, key):

@@ -36,8 +36,10 @@ class Hoisted:
 
 def compile_hoisted(fn, *example_args, min_size: int = 2) -> Hoisted:
     """``fn`` compiled for the shapes of ``example_args`` (arrays or
-    ``jax.ShapeDtypeStruct``), with every array constant of its trace holding at least
-    ``min_size`` elements passed as an argument instead of folded into the program."""
+    ``jax.ShapeDtypeStruct``), with every array constant of its top-level trace holding
+    at least ``min_size`` elements passed as an argument instead of folded into the
+    program (those closed over inside an inner ``jax.jit`` stay in it; scan, checkpoint
+    and custom_jvp / custom_vjp bodies hoist theirs).  The arrays go to the device once."""
     closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*example_args)
     out_tree = jax.tree_util.tree_structure(out_shape)
     consts = list(closed.consts)
@@ -52,5 +54,5 @@ def compile_hoisted(fn, *example_args, min_size: int = 2) -> Hoisted:
 
     # jit's name for it (logs, jax.log_compiles): the function's own
     run.__name__ = run.__qualname__ = getattr(fn, "__name__", "run")
-    arrays = [consts[k] for k in big]
+    arrays = [jax.device_put(consts[k]) for k in big]
     return Hoisted(jax.jit(run).lower(example_args, arrays).compile(), arrays)

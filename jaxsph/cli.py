@@ -100,6 +100,7 @@ def _parser():
     i.add_argument("--t-end", type=float, help="override time.t_end")
     from inverse import cli as inverse_cli  # calibrate, sweep (the inverse package)
     inverse_cli.add_parsers(sub)
+    p.subcommands = sub.choices  # name -> its parser (main's unrecognized arguments)
     return p
 
 
@@ -168,10 +169,16 @@ def _wall_lines(sc, kinds) -> list:
     for k, m in enumerate(models):
         vel = m.velocity
         if vel == "zero":  # the model's name, not the wall's speed: say which it is
-            vk = v_all[kind == k + 1]
-            moving = len(vk) and np.any(vk != 0)
-            vel += (f" (its own, {[float(f'{a:.6g}') for a in vk[0]]})" if moving
-                    else " (its own, at rest)")
+            # (blocks of one model share a code: a cavity's walls and lid, each its own)
+            vs = np.unique(v_all[kind == k + 1], axis=0)
+            if not np.any(vs != 0):
+                vel += " (its own, at rest)"
+            elif len(vs) <= 3:
+                vel += " (its own, " + ", ".join(
+                    str([float(f"{a:.6g}") for a in u]) for u in vs) + ")"
+            else:
+                vel += (f" (its own, {len(vs)} velocities, up to "
+                        f"{float(np.max(np.linalg.norm(vs, axis=1))):.6g})")
         what = (f"{m.type}" if m.type == "repulsive" else
                 f"{m.type}, pressure {m.pressure}, velocity {vel}"
                 + (f", volume {m.volume}" if m.pressure == "adami" else ""))
@@ -293,13 +300,21 @@ def _ignore_sigint():
 
 
 def main(argv=None, *, exit_at_once: bool = False) -> int:
+    given = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = _parser().parse_args(argv)
+        parser = _parser()
+        args, extra = parser.parse_known_args(given)
+        if extra:  # named by the subcommand's parser, whose --help lists its options
+            msg = f"unrecognized arguments: {' '.join(extra)}"
+            # a bare word right after a --set value: the value's second word
+            after_set = [a for k, a in enumerate(given[2:], 2)
+                         if a in extra and not a.startswith("-")
+                         and given[k - 2] in ("--set", "--unset")]
+            if after_set:
+                msg += " (a --set value with spaces needs quotes: --set 'KEY=VALUE')"
+            parser.subcommands[args.cmd].error(msg)
     except _UsageError as e:
         msg, prog = e.args
-        given = sys.argv[1:] if argv is None else argv
-        if "unrecognized arguments" in msg and any(a in ("--set", "--unset") for a in given):
-            msg += " (a --set value with spaces needs quotes: --set 'KEY=VALUE')"
         return _err(f"{msg} (see {prog} --help)")
     if args.cmd in ("calibrate", "sweep"):
         from inverse import cli as inverse_cli

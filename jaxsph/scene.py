@@ -337,7 +337,7 @@ UNSET = object()
 def parse_unset(text: str):
     """'section.key' -> (['section', 'key'], UNSET): an override that removes the key."""
     keys = [p.strip() for p in text.strip().split(".") if p.strip()]
-    if not keys or "=" in text:
+    if len(keys) < 2 or "=" in text:  # (a lone 'time' or 'block' removed the whole table)
         raise SceneError(f"--unset expects section.key (no value), got {text!r}")
     return keys, UNSET
 

@@ -690,12 +690,17 @@ TANK = os.path.join(ROOT, "cases", "hydrostatic_tank_2d.toml")
     (["info"], "jaxsph: error: info: the following arguments are required: scene (see "
                "jaxsph info --help)"),
     (["info", DAM, "--set", "sph.kernel=quintic", "spline"],
-     "unrecognized arguments: spline (a --set value with spaces needs quotes"),
+     "jaxsph: error: info: unrecognized arguments: spline (a --set value with spaces needs "
+     "quotes: --set 'KEY=VALUE') (see jaxsph info --help)"),
+    # no quoting hint for a mistyped option beside a --set
+    (["info", DAM, "--set", "time.t_end=0.1", "--ovewrite"],
+     "jaxsph: error: info: unrecognized arguments: --ovewrite (see jaxsph info --help)"),
+    (["info", DAM, "--unset", "time"], "--unset expects section.key (no value), got 'time'"),
     (["info", os.path.join(ROOT, "cases", "calibrate_sod_twin.toml")],
      "case: unknown section in a scene file: this looks like a calibration file; run it "
      "with jaxsph calibrate"),
 ], ids=["unset-hint", "unset-missing", "unset-value", "t-end-twice", "no-command",
-        "no-scene", "unquoted-set", "calibration-file"])
+        "no-scene", "unquoted-set", "mistyped-option", "unset-table", "calibration-file"])
 def test_command_line_mistakes_get_one_line_that_says_what_to_do(capsys, argv, message):
     """User walk-through (12-24): --set could not remove a key (so '--set time.dt=...'
     was refused on 13 of 16 case files, with advice the command line could not follow);
@@ -719,6 +724,11 @@ def test_info_says_whose_velocity_a_zero_wall_velocity_is(capsys):
     assert "velocity zero (its own, [1.0, 0.0])" in capsys.readouterr().out
     assert main(["info", TANK]) == 0
     assert "velocity zero (its own, at rest)" in capsys.readouterr().out
+    # blocks of one model share a line: each velocity (the cavity's walls and its lid)
+    cavity = os.path.join(ROOT, "cases", "lid_driven_cavity_2d.toml")
+    assert main(["info", cavity, "--unset", "block.walls.wall_velocity", "--unset",
+                 "block.lid.wall_velocity"]) == 0
+    assert "velocity zero (its own, [0.0, 0.0], [1.0, 0.0])" in capsys.readouterr().out
 
 
 def test_a_simulation_checks_its_dt_before_compiling():

@@ -718,13 +718,24 @@ def test_a_riemann_x0_outside_the_fluid_is_refused(tmp_path, capsys):
      "reference.riemann.gamma: gamma = 1.67, but the scene's gas has gamma = 1.4"),
     ("left = [1.0, 0.0, 1.0]", "left = [2.0, 0.0, 3.0]", [],
      "reference.riemann.left: the left state [rho, u, p] = [2.0, 0.0, 3.0] is not the "
-     "scene's [1.0, 0.0, 1.0] (its fluid left of x0 = 0)"),
+     "scene's: 704 of its 704 fluid particles left of x0 = 0 (beyond 2 kappa h_max = "
+     "0.06) differ, the first at x = -0.499688 with [1.0, 0.0, 1.0]"),
     ("right = [0.125, 0.0, 0.1]", "right = [0.125, 0.5, 0.1]", [],
      "reference.riemann.right: the right state [rho, u, p] = [0.125, 0.5, 0.1] is not"),
+    # the diaphragm misplaced: a median per side still saw the left state left of 0.3
+    ("x0 = 0.0 }", "x0 = 0.3 }", [],
+     "reference.riemann.left: the left state [rho, u, p] = [1.0, 0.0, 1.0] is not the "
+     "scene's: 48 of its 848 fluid particles left of x0 = 0.3"),
+    # gamma fitted: the scene's is the start, the reference must say the truth's
+    ("beta = { initial = 2.0, lower = 0.05, upper = 6.0 }\n\n[reference]\nriemann = { "
+     "left = [1.0, 0.0, 1.0], right = [0.125, 0.0, 0.1], gamma = 1.4, x0 = 0.0 }",
+     "gamma = { initial = 1.6, lower = 1.1, upper = 2.0 }\n\n[reference]\nriemann = { "
+     "left = [1.0, 0.0, 1.0], right = [0.125, 0.0, 0.1], x0 = 0.0 }", [],
+     "reference.riemann.gamma: gamma is fitted, so the scene's gamma is only its start"),
     # the scene's gas changed, the file's gamma left as it was
     ("", "", ["--set", "eos.gamma=1.6667"],
      "reference.riemann.gamma: gamma = 1.4, but the scene's gas has gamma = 1.6667"),
-], ids=["gamma", "left", "right", "scene-gamma"])
+], ids=["gamma", "left", "right", "x0", "gamma-fitted", "scene-gamma"])
 def test_a_riemann_reference_of_another_problem_is_refused(tmp_path, capsys, old, new,
                                                            sets, message):
     """The exact solution's states and gamma were never compared with the scene's: a
