@@ -183,7 +183,7 @@ def _write_history(path, fit, pb):
 
 
 def _sweep(args) -> int:
-    from jaxsph.cli import output_problem, scene_error, scene_overrides, stop_requests
+    from jaxsph.cli import count, output_problem, scene_error, scene_overrides, stop_requests
     from jaxsph.scene import SceneError, load
     from . import sweep
     log = _log(args.quiet)
@@ -206,8 +206,8 @@ def _sweep(args) -> int:
     if why:
         return _err(why)
     m = len(next(iter(values.values())))
-    header = (lambda spf: f"jaxsph: sweep {sc.name}: {m} member{'s' if m != 1 else ''} x {sc.n_particles} "  # noqa: E731
-              f"particles, {sc.n_frames} frames x {spf} steps -> {out}")
+    header = (lambda spf: f"jaxsph: sweep {sc.name}: {count(m, 'member')} x "  # noqa: E731
+              f"{sc.n_particles} particles, {sc.n_frames} frames x {spf} steps -> {out}")
     # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
     # are written (a second signal abandons it at once)
     with stop_requests() as stops:
@@ -225,7 +225,8 @@ def _sweep(args) -> int:
     if advice:
         log(f"jaxsph: {advice}")
     grown = f", grown {r.reallocations} time(s)" if r.reallocations else ""
-    log(f"jaxsph: {m} member{'s' if m != 1 else ''} on {r.devices} device(s), {r.member_batch} per vmapped batch, "
+    log(f"jaxsph: {count(m, 'member')} on {r.devices} device(s), {r.member_batch} per "
+        f"vmapped batch, "
         f"neighbour capacity {r.capacity}{grown}: compile {r.compile_s:.2f} s, "
         f"run {r.run_s:.2f} s -> {out}")
     if stops:

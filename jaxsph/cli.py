@@ -675,8 +675,13 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
     return 0
 
 
+def count(n: int, noun: str) -> str:
+    """'1 frame', '2 frames'."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def _frames(n: int) -> str:
-    return f"{n} frame" + ("" if n == 1 else "s")
+    return count(n, "frame")
 
 
 def _guard_options(sc, args) -> dict:

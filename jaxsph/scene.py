@@ -733,10 +733,9 @@ def _build(raw: dict, file: str) -> Scene:
             fix = f"use layers = {need}"
         else:
             fix = f"make the box {need} rows of dx thick"
-        rows = "1 row" if b.layers == 1 else f"{b.layers} rows"
-        raise SceneError(f"{rows} of dummy particles (depth {b.layers * b.dx:.4g}) "
-                         f"{'does' if b.layers == 1 else 'do'} not fill the kernel support kappa h = {reach:.4g}: "
-                         f"{fix}", file=file, key=f"block[{i}]" + (
+        rows, verb = ("1 row", "does") if b.layers == 1 else (f"{b.layers} rows", "do")
+        raise SceneError(f"{rows} of dummy particles (depth {b.layers * b.dx:.4g}) {verb} "
+                         f"not fill the kernel support kappa h = {reach:.4g}: {fix}", file=file, key=f"block[{i}]" + (
                              ".layers" if "use layers" in fix else
                              ".shape" if shape_i == "surface" else ""))
     if ghosts and grad_h:

@@ -379,7 +379,8 @@ def test_a_particle_through_a_wall_stops_the_run_with_its_index():
 
 
 @pytest.mark.parametrize("walls_text, match", [
-    (FRAME.format(layers=1, extra=""), r"block\[1\].layers: 1 row of dummy particles \(depth 0.05\) does not fill"),
+    (FRAME.format(layers=1, extra=""),
+     r"block\[1\].layers: 1 row of dummy particles \(depth 0.05\) does not fill"),
     (FRAME.format(layers=3, extra='boundary = "ghost"'),
      r"block\[1\].boundary: unknown value 'ghost'.*allowed: dummy, repulsive"),
     (FRAME.format(layers=3, extra='wall_pressure = "adamy"'),
