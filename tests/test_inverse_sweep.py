@@ -596,10 +596,13 @@ def test_a_signal_ends_the_sweep_with_the_frames_done(tmp_path):
                                    f["summary/kinetic_energy"][:], rtol=1e-10)
 
 
-def test_each_member_is_dated_where_a_single_run_stops():
+def test_each_member_is_dated_where_a_single_run_stops(monkeypatch):
     """Particles thrown at a floor cross it; each member's first flagged step is the step
     a single run with the member's constants stops at (its SimulationError), and the
-    table and the file say it (the sweep kept only a flags bit before)."""
+    table and the file say it (the sweep kept only a flags bit before).  The frame-end
+    test of the wall boxes is switched off here (its own test is
+    test_wall_crossing_flag): the steps' CROSSING guard alone must mark the members, as
+    it must for a particle that has left the wall's box again by the frame's end."""
     import dataclasses
     import sys
 
@@ -611,7 +614,14 @@ def test_each_member_is_dated_where_a_single_run_stops():
     from jaxsph.simulate import SimulationError
     sc = loads(TANK.format(effects="", vy=-10.0, walls=FRAME.format(layers=3, extra="")),
                file="thrown.toml")
-    r = sweep.run_sweep(sc, {"c0": np.array([10.0, 12.0])}, keep_frames=False)
+    # the sweep's programs are memoised: built afresh with the frame-end test off, and
+    # forgotten after, so that no other test gets them
+    monkeypatch.setattr(sweep, "_wall_crossing", lambda s, cfg: jnp.zeros((), bool))
+    sweep._programs.cache_clear()
+    try:
+        r = sweep.run_sweep(sc, {"c0": np.array([10.0, 12.0])}, keep_frames=False)
+    finally:
+        sweep._programs.cache_clear()
     for i, c0 in enumerate((10.0, 12.0)):
         prm = dataclasses.replace(sc.params, c0=jnp.asarray(c0, sc.params.c0.dtype))
         sim = Simulation(sc.cfg, sc.state, prm, t_frame=sc.t_frame, n_frames=sc.n_frames,
@@ -624,7 +634,7 @@ def test_each_member_is_dated_where_a_single_run_stops():
     # the steps' CROSSING guard counts as a wall crossing (the frame-end test alone missed
     # a particle that had left the wall's box again by then)
     from jaxsph.simulate import CROSSING
-    assert np.all(r.wall_crossing >= ((r.flags & CROSSING) != 0)) and r.wall_crossing.all()
+    assert np.all((r.flags & CROSSING) != 0) and r.wall_crossing.all()
 
 
 def test_a_member_gone_non_finite_does_not_rerun_the_frame(tmp_path, capsys):
