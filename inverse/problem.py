@@ -532,6 +532,15 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         if kind != "profile" or cfg.dim != 1:
             raise CalibrationError(f"the exact Riemann solution is a 1D profile at t_end; "
                                    f"this is a {cfg.dim}D {kind}", file=file, key=key)
+        if cfg.eos != "gamma_law":  # it was sampled for gamma = 1.4 whatever the gas
+            other = {"ideal_gas": " (jaxsph.exact.isothermal.sample gives the isothermal "
+                                  "gas's: write it to a CSV and give it as the csv "
+                                  "reference)"}.get(cfg.eos, "")
+            raise CalibrationError(f"the exact Riemann solution (jaxsph.exact.riemann) is "
+                                   f"a gamma-law gas's, p = (gamma - 1) rho e; the scene's "
+                                   f"EOS is {cfg.eos!r}: the exact solution would be "
+                                   f"another problem's{other}",
+                                   file=file, key=key)
         sides = []
         for side in ("left", "right"):
             v = rs.get(side)
@@ -539,16 +548,15 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
                 raise CalibrationError(f"give the {side} state as [rho, u, p], got {v!r}",
                                        file=file, key=f"{key}.{side}")
             sides.append(tuple(_number(c, file, f"{key}.{side}") for c in v))
-        # the scene's gamma by default (1.4 where the EOS has none); a given one must be
-        # it, unless gamma is fitted (then the scene's is only the start: give the truth)
-        gas = cfg.eos == "gamma_law"
-        scene_gam = float(prm0.gamma) if gas else 1.4
-        if gas and "gamma" in theta0 and "gamma" not in rs:
+        # the scene's gamma by default; a given one must be it, unless gamma is fitted
+        # (then the scene's is only the start: give the truth)
+        scene_gam = float(prm0.gamma)
+        if "gamma" in theta0 and "gamma" not in rs:
             raise CalibrationError("gamma is fitted, so the scene's gamma is only its start: "
                                    "give the exact solution's gamma here", file=file,
                                    key=f"{key}.gamma")
         gam = _number(rs.get("gamma", scene_gam), file, f"{key}.gamma")
-        if gas and "gamma" not in theta0 and abs(gam - scene_gam) > 1e-6 * scene_gam:
+        if "gamma" not in theta0 and abs(gam - scene_gam) > 1e-6 * scene_gam:
             raise CalibrationError(f"gamma = {gam:g}, but the scene's gas has gamma = "
                                    f"{scene_gam:g}: the exact solution would be another "
                                    f"gas's (drop gamma here: it defaults to the scene's)",
@@ -563,8 +571,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             sol = riemann_sample(*sides, coords_ref[:, 0], model.scene.t_end, gamma=gam, x0=x0)
         except ValueError as e:  # e.g. rho or p <= 0, gamma <= 1
             raise CalibrationError(str(e), file=file, key=key) from None
-        if gas:  # the states must be the scene's own: else it is another problem's solution
-            _check_riemann_states(sides, x0, scene_gam, st0, fluid, cfg, file, key)
+        # the states must be the scene's own: else it is another problem's solution
+        _check_riemann_states(sides, x0, scene_gam, st0, fluid, cfg, file, key)
         names = {"rho": "rho", "vx": "u", "p": "p", "u": "e"}
         try:
             values_ref = np.concatenate([sol[names[f]] for f in fields])

@@ -751,6 +751,22 @@ def test_a_riemann_reference_of_another_problem_is_refused(tmp_path, capsys, old
     assert rc == 2 and message in err, err
 
 
+def test_a_riemann_reference_for_a_gas_that_is_not_gamma_law_is_refused():
+    """The exact solution was sampled for gamma = 1.4 whatever the scene's EOS (an
+    audit, 12-24): the isothermal tube (ideal_gas, p = (rho - rho0) R_u T / M) fitted
+    against the gamma-law gas's solution without a word."""
+    text = (f'[case]\nfile = "{ROOT}/cases/isothermal_shock_tube_1d.toml"\n'
+            "[parameters]\nalpha = { initial = 1.0 }\n[reference]\nriemann = { "
+            "left = [1.0, 0.0, 1.0], right = [0.125, 0.0, 0.125] }\n[observable]\n"
+            'type = "profile"\nfield = ["rho"]\npoints = { lo = -0.4, hi = 0.4, n = 9 }\n')
+    with pytest.raises(problem.CalibrationError) as e:
+        problem.loads(text, file="c.toml", base=ROOT)
+    assert ("c.toml: reference.riemann: the exact Riemann solution (jaxsph.exact.riemann) "
+            "is a gamma-law gas's, p = (gamma - 1) rho e; the scene's EOS is 'ideal_gas': "
+            "the exact solution would be another problem's (jaxsph.exact.isothermal.sample"
+            in str(e.value)), str(e.value)
+
+
 def test_a_riemann_gamma_defaults_to_the_scenes():
     """Without gamma the exact solution takes the scene's (it took 1.4 whatever the gas):
     the reference of a gamma = 5/3 tube is that gas's solution."""
