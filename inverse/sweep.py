@@ -650,8 +650,7 @@ def member_flags(r: SweepResult, i: int) -> str:
 
 def _down4(v: float) -> float:
     """``v`` to 4 significant digits, rounded down (a time step rounded up could miss)."""
-    scale = 10.0 ** (math.floor(math.log10(v)) - 3)
-    return math.floor(v / scale) * scale
+    return simulate.round_down(v, 4)
 
 
 def dt_advice(r: SweepResult, sc) -> str | None:

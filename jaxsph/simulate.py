@@ -380,6 +380,15 @@ def _apart(value, *bounds) -> str:
     return repr(value)
 
 
+def round_down(x: float, digits: int) -> float:
+    """x > 0 to ``digits`` significant digits, rounded down (advice on a time step that
+    stays on the safe side; a time step rounded up could miss its limit)."""
+    if not (x > 0 and math.isfinite(x)):
+        return x
+    scale = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return math.floor(x / scale) * scale
+
+
 def _nested_scan(body, init, n: int):
     """``lax.scan(body, init, length=n)`` as an outer scan over n // g remat'ed groups of
     g = round(sqrt(n)) steps, then the n % g remaining ones."""
@@ -739,7 +748,10 @@ class Simulation:
         raise SimulationError(
             f"run stopped at step {step} (t = {t:.6g}): dt = {dt:.6g} is above the {crit} "
             f"time-step limit {limit:.6g} of the current flow, set by particle #{i} at "
-            f"{pos} ({nums}; v_max = {vmax:.4g}); lower time.dt or time.cfl, or set "
+            f"{pos} ({nums}; v_max = {vmax:.4g}); lower dt to {round_down(limit, 4):.4g} "
+            f"or less (time.dt, or time.cfl times {round_down(limit / dt, 3):.3g} or less "
+            f"where dt is automatic; leave room, as the limit can fall further while the "
+            f"flow develops), or set "
             f"time.allow_dt_above_limit = true. The last good frame is in the output.",
             step=step, time=t, quantity=f"dt ({crit})", particles=(i,))
 

@@ -141,6 +141,16 @@ def test_dt_recheck_stops_the_strong_shock(tmp_path, capsys):
     assert "is above the cfl_viscous time-step limit" in err[0]
     assert "of the current flow, set by particle #" in err[0] and "c = " in err[0]
     assert "set time.allow_dt_above_limit = true" in err[0]
+    # the advice's numbers: the limit, and the factor on cfl that would have met it
+    import re
+    dt, limit, advised, factor = (float(v) for v in re.search(
+        r"dt = ([0-9.e+-]+) is above the cfl_viscous time-step limit ([0-9.e+-]+) .*"
+        r"lower dt to ([0-9.e+-]+) or less \(time.dt, or time.cfl times ([0-9.e+-]+) "
+        r"or less",
+        err[0]).groups())
+    assert advised == pytest.approx(limit, rel=1e-3) and advised <= limit
+    assert factor * dt <= limit
+    assert factor == pytest.approx(limit / dt, rel=1e-2)
     d = output.read(out)
     assert len(d["time"]) >= 2 and np.all(np.isfinite(d["position"]))
     # the scene may allow it
