@@ -686,10 +686,13 @@ def _frames(n: int) -> str:
 
 def _guard_options(sc, args) -> dict:
     """Simulation keywords for the run-time guards: the time-step re-check unless the
-    scene sets ``time.allow_dt_above_limit``; per-step checks with ``--debug``; the
+    scene sets ``time.allow_dt_above_limit`` (with the smallest initial limit an
+    automatic dt was set from, for its advice); per-step checks with ``--debug``; the
     neighbour list's growth bound from ``guards.max_neighbour_growth``."""
+    auto = sc.raw.get("time", {}).get("dt", "auto") == "auto" and sc.limits
     return {"check_dt": sc.check_dt, "debug": bool(args.debug),
-            "max_neighbour_growth": sc.max_neighbour_growth}
+            "max_neighbour_growth": sc.max_neighbour_growth,
+            "dt_basis": min(sc.limits.values()) if auto else None}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -24,6 +24,7 @@ box: its pairs would be missed).
 from __future__ import annotations
 
 import dataclasses
+import decimal
 import functools
 import math
 import sys
@@ -382,11 +383,13 @@ def _apart(value, *bounds) -> str:
 
 def round_down(x: float, digits: int) -> float:
     """x > 0 to ``digits`` significant digits, rounded down (advice on a time step that
-    stays on the safe side; a time step rounded up could miss its limit)."""
+    stays on the safe side; a time step rounded up could miss its limit).  Decimal, not
+    x / 10^e: that turned 0.7 into 0.699 and divided by zero below 1e-319."""
     if not (x > 0 and math.isfinite(x)):
         return x
-    scale = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
-    return math.floor(x / scale) * scale
+    d = decimal.Decimal(repr(float(x)))
+    unit = decimal.Decimal(1).scaleb(d.adjusted() - digits + 1)
+    return float(d.quantize(unit, rounding=decimal.ROUND_FLOOR))
 
 
 def _nested_scan(body, init, n: int):
@@ -541,7 +544,8 @@ class Simulation:
                  n_frames: int, steps_per_frame: int, log: Callable = None,
                  step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None,
                  check_dt: bool = False, dt_tolerance: float = 0.0, debug: bool = False,
-                 max_neighbour_growth: Optional[float] = None):
+                 max_neighbour_growth: Optional[float] = None,
+                 dt_basis: Optional[float] = None):
         """``check_dt``: after every frame (every step with ``debug``) re-evaluate the
         time-step criteria (:func:`jaxsph.timestep.limiting_particles`) for the current
         flow and stop with a :class:`SimulationError` when dt exceeds the smallest
@@ -552,7 +556,9 @@ class Simulation:
         times its initial capacity need (particles clumping or collapsing; see
         :meth:`_grow`); None: :data:`MAX_NEIGHBOUR_GROWTH` for the EOS (4 for the weakly
         compressible ``tait`` and ``linear``, 32 for gases).  Raise it for a physical
-        compression beyond that (an implosion)."""
+        compression beyond that (an implosion).  ``dt_basis``: where dt is automatic,
+        the smallest time-step limit of the initial state it was set from (dt = time.cfl
+        x dt_basis): the time-step stop then says which time.cfl meets the limit."""
         if debug:
             cfg = cfg.replace(rebuild_every=1)
         from .rhs import check_config
@@ -564,6 +570,7 @@ class Simulation:
                              f"{steps_per_frame // cfg.rebuild_every * cfg.rebuild_every} "
                              f"steps and said {steps_per_frame})")
         self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
+        self.dt_basis = dt_basis
         self.cfg, self.params = cfg, params
         why = check_h_factor(float(params.h_factor), cfg)
         if why:
@@ -748,12 +755,20 @@ class Simulation:
         raise SimulationError(
             f"run stopped at step {step} (t = {t:.6g}): dt = {dt:.6g} is above the {crit} "
             f"time-step limit {limit:.6g} of the current flow, set by particle #{i} at "
-            f"{pos} ({nums}; v_max = {vmax:.4g}); lower dt to {round_down(limit, 4):.4g} "
-            f"or less (time.dt, or time.cfl times {round_down(limit / dt, 3):.3g} or less "
-            f"where dt is automatic; leave room, as the limit can fall further while the "
-            f"flow develops), or set "
+            f"{pos} ({nums}; v_max = {vmax:.4g}); {self._dt_advice(limit)}, or set "
             f"time.allow_dt_above_limit = true. The last good frame is in the output.",
             step=step, time=t, quantity=f"dt ({crit})", particles=(i,))
+
+    def _dt_advice(self, limit: float) -> str:
+        """What to set so that dt meets ``limit``: a time.cfl where dt is automatic (dt =
+        cfl x ``dt_basis``, then lowered to whole steps a frame; a factor on the old cfl,
+        measured against that lowered dt, could give the same dt again), else a time.dt."""
+        room = "leave room, as the limit can fall further while the flow develops"
+        if self.dt_basis is not None:
+            return (f"set time.cfl = {round_down(limit / self.dt_basis, 3):.3g} or lower "
+                    f"(dt = cfl x {self.dt_basis:.4g}, the smallest limit at the start; "
+                    f"{room})")
+        return f"lower time.dt to {round_down(limit, 4):.4g} or less ({room})"
 
     def _overflowed_first(self, step, first_bad):
         """Did the list overflow at ``first_bad`` (the first failing step of the frame

@@ -141,16 +141,27 @@ def test_dt_recheck_stops_the_strong_shock(tmp_path, capsys):
     assert "is above the cfl_viscous time-step limit" in err[0]
     assert "of the current flow, set by particle #" in err[0] and "c = " in err[0]
     assert "set time.allow_dt_above_limit = true" in err[0]
-    # the advice's numbers: the limit, and the factor on cfl that would have met it
+    # the advice's numbers: a time.cfl (dt is automatic here) whose dt meets the limit;
+    # a factor on the old cfl, measured against the dt lowered to whole steps a frame,
+    # could give the same dt again (a review, 12-24)
     import re
-    dt, limit, advised, factor = (float(v) for v in re.search(
+    dt, limit, cfl, basis = (float(v) for v in re.search(
         r"dt = ([0-9.e+-]+) is above the cfl_viscous time-step limit ([0-9.e+-]+) .*"
-        r"lower dt to ([0-9.e+-]+) or less \(time.dt, or time.cfl times ([0-9.e+-]+) "
-        r"or less",
+        r"set time.cfl = ([0-9.e+-]+) or lower \(dt = cfl x ([0-9.e+-]+), the smallest",
         err[0]).groups())
-    assert advised == pytest.approx(limit, rel=1e-3) and advised <= limit
-    assert factor * dt <= limit
-    assert factor == pytest.approx(limit / dt, rel=1e-2)
+    sets = ["block.0.dx=0.005", "block.1.dx=0.005"]
+    assert basis == pytest.approx(min(load(STRONG, sets).limits.values()), rel=1e-3)
+    assert cfl <= limit / basis and cfl == pytest.approx(limit / basis, rel=1e-2)
+    assert load(STRONG, sets + [f"time.cfl={cfl}"]).dt <= limit
+    # a given dt: the advice is a time.dt, rounded down
+    main(["run", STRONG, "--out", str(tmp_path / "s3.h5"), "--quiet", "--unset", "time.cfl",
+          "--set", f"time.dt={dt!r}", *(a for x in sets for a in ("--set", x))])
+    given = capsys.readouterr().err
+    found = re.search(r"time-step limit ([0-9.e+-]+) of .* lower time.dt to ([0-9.e+-]+) "
+                      r"or less", given)
+    assert found and "time.cfl" not in given, given
+    limit, advised = (float(v) for v in found.groups())
+    assert advised <= limit and advised == pytest.approx(limit, rel=1e-3)
     d = output.read(out)
     assert len(d["time"]) >= 2 and np.all(np.isfinite(d["position"]))
     # the scene may allow it
