@@ -226,8 +226,7 @@ def _sweep(args) -> int:
         log(f"jaxsph: {advice}")
     grown = f", grown {r.reallocations} time(s)" if r.reallocations else ""
     log(f"jaxsph: {count(m, 'member')} on {r.devices} device(s), {r.member_batch} per "
-        f"vmapped batch, "
-        f"neighbour capacity {r.capacity}{grown}: compile {r.compile_s:.2f} s, "
+        f"vmapped batch, neighbour capacity {r.capacity}{grown}: compile {r.compile_s:.2f} s, "
         f"run {r.run_s:.2f} s -> {out}")
     if stops:
         log(f"jaxsph: stopped by {signal.Signals(stops[0]).name} after frame "

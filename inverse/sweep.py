@@ -172,12 +172,6 @@ def _dt_ratios(carry, prm_b, dt: float, m: int, cfg) -> np.ndarray:
     return dt / timestep.member_limits(st, p, rates, aux, cfg).astype(float)
 
 
-def _auto_cfl(sc) -> float | None:
-    """cfl where the scene's dt is automatic (dt = cfl x the smallest limit), else None."""
-    t = sc.raw.get("time", {})
-    return float(t.get("cfl", 1.0)) if t.get("dt", "auto") == "auto" else None
-
-
 def _given_dt(sc) -> str:
     given = sc.raw.get("time", {}).get("dt")
     return ("time.dt" if not isinstance(given, (int, float)) or given == sc.dt else
@@ -196,7 +190,7 @@ def start_dt(sc, values: dict, ratio: np.ndarray, fit: bool = True):
 
     A dt the scene file gives that is above a member's limit raises :class:`SweepError`,
     as ``jaxsph run`` refuses it for one run, unless ``time.allow_dt_above_limit``."""
-    cfl = _auto_cfl(sc)
+    cfl = sc.auto_cfl
     dt = float(sc.dt)
     worst = int(np.nanargmax(ratio)) if np.any(np.isfinite(ratio)) else None
     if worst is None:
@@ -674,7 +668,7 @@ def dt_advice(r: SweepResult, sc) -> str | None:
     worst = float(np.max(r.dt_ratio[over]))
     dt = r.dt or sc.dt
     basis = min(min(sc.limits.values(), default=math.inf), r.dt_basis)
-    if _auto_cfl(sc) is not None and math.isfinite(basis):  # dt <= cfl x that limit
+    if sc.auto_cfl is not None and math.isfinite(basis):  # dt <= cfl x that limit
         fix = f"--set time.cfl={_down4(dt / worst / basis):.4g}"
     else:
         fix = f"--set time.dt={_down4(dt / worst):.4g}"

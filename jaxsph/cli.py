@@ -689,7 +689,7 @@ def _guard_options(sc, args) -> dict:
     scene sets ``time.allow_dt_above_limit`` (with the smallest initial limit an
     automatic dt was set from, for its advice); per-step checks with ``--debug``; the
     neighbour list's growth bound from ``guards.max_neighbour_growth``."""
-    auto = sc.raw.get("time", {}).get("dt", "auto") == "auto" and sc.limits
+    auto = sc.auto_cfl is not None and sc.limits
     return {"check_dt": sc.check_dt, "debug": bool(args.debug),
             "max_neighbour_growth": sc.max_neighbour_growth,
             "dt_basis": min(sc.limits.values()) if auto else None}

@@ -214,6 +214,13 @@ class Scene:
                     f"{reach:.4g}; it has {b.layers}")
         return None
 
+    @property
+    def auto_cfl(self) -> float | None:
+        """time.cfl where dt is automatic (dt = cfl x the smallest initial limit of
+        :attr:`limits`, then lowered to whole steps a frame), else None."""
+        t = self.raw.get("time", {})
+        return float(t.get("cfl", 1.0)) if t.get("dt", "auto") == "auto" else None
+
     def value_problem(self, name: str, value: float) -> str | None:
         """Why this scene cannot run with the constant ``name`` at ``value`` (a sweep
         member, a fit's start, bounds or twin), or None: h_factor as its file would refuse
@@ -735,7 +742,8 @@ def _build(raw: dict, file: str) -> Scene:
             fix = f"make the box {need} rows of dx thick"
         rows, verb = ("1 row", "does") if b.layers == 1 else (f"{b.layers} rows", "do")
         raise SceneError(f"{rows} of dummy particles (depth {b.layers * b.dx:.4g}) {verb} "
-                         f"not fill the kernel support kappa h = {reach:.4g}: {fix}", file=file, key=f"block[{i}]" + (
+                         f"not fill the kernel support kappa h = {reach:.4g}: {fix}",
+                         file=file, key=f"block[{i}]" + (
                              ".layers" if "use layers" in fix else
                              ".shape" if shape_i == "surface" else ""))
     if ghosts and grad_h:
