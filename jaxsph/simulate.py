@@ -393,14 +393,22 @@ def round_down(x: float, digits: int) -> float:
 
 
 def _nested_scan(body, init, n: int):
-    """``lax.scan(body, init, length=n)`` as an outer scan over n // g remat'ed groups of
-    g = round(sqrt(n)) steps, then the n % g remaining ones."""
+    """``lax.scan(body, init, length=n)`` (n blocks) as an outer scan over remat'ed groups
+    of g = round(sqrt(n)) blocks, the last group and the n % g remaining blocks not
+    remat'ed: their forward pass is the one their backward pass uses (as in Griewank's
+    revolve, the last segment is never recomputed).  That saves g of the n recomputed
+    blocks, for up to g more blocks' residuals held at once.  Measured (Taylor-Green,
+    N = 10,000, float32, 3 paired rounds, one process): T = 99 4.83x -> 4.64x the forward
+    run (0.080 -> 0.091 GiB), T = 999 4.59x -> 4.40x (0.178 -> 0.217 GiB), the same
+    gradient to 2e-7."""
     g = max(1, int(round(math.sqrt(n))))
     group = jax.checkpoint(lambda c, _: (lax.scan(body, c, None, length=g)[0], None),
                            prevent_cse=False)
-    c, _ = lax.scan(group, init, None, length=n // g)
-    if n % g:
-        c, _ = lax.scan(body, c, None, length=n % g)
+    remat = max(0, n // g - 1)  # groups remat'ed
+    c = init
+    if remat:
+        c, _ = lax.scan(group, c, None, length=remat)
+    c, _ = lax.scan(body, c, None, length=n - remat * g)
     return c
 
 

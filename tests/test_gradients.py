@@ -120,3 +120,34 @@ def test_grad_through_the_hydrostatic_density_diffusion_matches_central_differen
         at = lambda a: dataclasses.replace(prm, **{name: jnp.asarray(a, v0.dtype)})  # noqa: E731
         fd = (f(at(v0 + eps)) - f(at(v0 - eps))) / (2 * eps)
     assert float(g) == pytest.approx(float(fd), rel=1e-5, abs=1e-12 * abs(float(val)))
+
+
+@pytest.mark.parametrize("n", range(1, 13))
+def test_nested_scan_is_the_plain_scan_with_only_its_last_group_stored(n):
+    """``simulate._nested_scan``: the value and gradient of ``lax.scan`` for every block
+    count n, with n // g - 1 remat'ed groups of g = round(sqrt(n)) blocks and the rest (the
+    last group and the n % g left over) stored, not recomputed."""
+    import math
+    from jax import lax
+
+    def body(c, _):
+        return jnp.sin(c) * 1.1 + 0.3 * c ** 2, None
+
+    def plain(c0):
+        return jnp.sum(lax.scan(body, c0, None, length=n)[0])
+
+    def nested(c0):
+        return jnp.sum(simulate._nested_scan(body, c0, n))
+
+    c0 = jnp.linspace(0.1, 0.5, 3)
+    assert float(nested(c0)) == pytest.approx(float(plain(c0)), rel=1e-14)
+    np.testing.assert_allclose(jax.grad(nested)(c0), jax.grad(plain)(c0), rtol=1e-13)
+
+    g = round(math.sqrt(n))
+    scans = [e for e in jax.make_jaxpr(nested)(c0).jaxpr.eqns if e.primitive.name == "scan"]
+    remat = [e for e in scans
+             if any(q.primitive.name in ("checkpoint", "remat", "remat2")
+                    for q in e.params["jaxpr"].jaxpr.eqns)]
+    stored = [e for e in scans if e not in remat]
+    assert [e.params["length"] for e in remat] == ([n // g - 1] if n // g > 1 else [])
+    assert [e.params["length"] for e in stored] == [n - (n // g - 1) * g]

@@ -155,7 +155,8 @@ def test_checkpoint_schemes_give_the_same_gradient(scheme):
     """'nested' (the fixture's) against the other schemes on the small shock tube."""
     path, ov, _, *_ = CASES["sod"]
     sc = load(path, ov)
-    t_end = 4 * 2 * sc.cfg.rebuild_every * sc.dt  # 8 blocks: groups of 3, a tail of 2
+    # 2 frames of 4 blocks: each one remat'ed group of 2, then a stored tail of 2
+    t_end = 4 * 2 * sc.cfg.rebuild_every * sc.dt
     grads = []
     for cp in (scheme, "nested"):
         m = make_model(sc, t_end=t_end, n_frames=2, checkpoint=cp)
