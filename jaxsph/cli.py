@@ -518,7 +518,9 @@ def _resume_plan(sc, path):
     ck = read_checkpoint(path)
     sc = _with_file_dt(sc, config)
     done = ck["frames"] - 1
-    if ck["step"] != done * sc.steps_per_frame or steps[0] != 0:
+    lowered = "steps_per_frame" in ck["attrs"]  # its dt was lowered: frames of more steps
+    if steps[0] != 0 or (ck["step"] < done * sc.steps_per_frame if lowered else
+                         ck["step"] != done * sc.steps_per_frame):
         raise ValueError(f"frame steps {steps[0]}..{ck['step']} do not match "
                          f"{sc.steps_per_frame} steps per frame from step 0")
     return ck, sc.n_frames - done, sc
@@ -539,6 +541,9 @@ def _resume_dict(ck):
             "step": ck["step"], **{k: attrs[k] for k in
                                    ("rebuild_every", "capacity_multiplier",
                                     "cell_list_capacity")},
+            # a run whose automatic dt was lowered (Simulation(adapt_cfl=...))
+            **{k: attrs[k] for k in ("steps_per_frame", "dt", "dt_since_step",
+                                     "dt_since_time") if k in attrs},
             # files written before the clumping bound's reference was kept lack it
             "initial_occupancy": int(attrs.get("initial_occupancy", -1))}
 
@@ -639,8 +644,11 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
     with stop_requests() as stops:
         try:
             what = "resuming" if resume else "running"
+            spf, dt = sc.steps_per_frame, sc.dt
+            if resume and "steps_per_frame" in resume:  # the dt the run was lowered to
+                spf, dt = int(resume["steps_per_frame"]), float(resume["dt"])
             log(f"jaxsph: {sc.name}: {what} {sc.n_particles} particles, {_frames(n_left)} x "
-                f"{sc.steps_per_frame} steps, dt {sc.dt:.4g} -> {out}")
+                f"{spf} steps, dt {dt:.4g} -> {out}")
             asked = sc.raw.get("sph", {}).get("rebuild_every", 0)
             if isinstance(asked, int) and asked > sc.cfg.rebuild_every:
                 log(f"jaxsph: rebuild_every = {asked} is longer than a frame; the "
@@ -668,6 +676,9 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             writer.close()
     ratio = (f"; largest dt / time-step limit {sim.stats.max_dt_ratio:.3g}"
              if sim.check_dt else "")
+    if sim.dt_changes:
+        ratio += (f"; dt lowered {count(len(sim.dt_changes), 'time')}, "
+                  f"{sim.dt_changes[0][2]:.4g} -> {sim.dt:.4g}")
     walls = ", wall crossings: 0" if sc.cfg.no_go else ""
     total = f" ({writer.n_frames} in all)" if n_before else ""
     log(f"jaxsph: wrote {_frames(writer.n_frames - n_before)} to {out}{total} "
@@ -688,11 +699,13 @@ def _guard_options(sc, args) -> dict:
     """Simulation keywords for the run-time guards: the time-step re-check unless the
     scene sets ``time.allow_dt_above_limit`` (with the smallest initial limit an
     automatic dt was set from, for its advice); per-step checks with ``--debug``; the
-    neighbour list's growth bound from ``guards.max_neighbour_growth``."""
+    neighbour list's growth bound from ``guards.max_neighbour_growth``; an automatic dt
+    lowered where the flow's limit falls below it, unless ``time.adapt_dt = false``."""
     auto = sc.auto_cfl is not None and sc.limits
     return {"check_dt": sc.check_dt, "debug": bool(args.debug),
             "max_neighbour_growth": sc.max_neighbour_growth,
-            "dt_basis": min(sc.limits.values()) if auto else None}
+            "dt_basis": min(sc.limits.values()) if auto else None,
+            "adapt_cfl": sc.auto_cfl if auto and sc.adapt_dt else None}
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -13,7 +13,7 @@ newton_iterations, dx; ``[eos]`` type and constants; ``[effects]`` gravity, arti
 physical_viscosity, energy, shifting, density_diffusion; ``[[block]]``
 particle blocks (fluid or wall: dummy or repulsive); ``[[ghost]]`` mirror walls;
 ``[repulsion]`` the repulsive wall force's constants; ``[time]`` t_end, dt, cfl,
-output_every, allow_dt_above_limit; ``[guards]`` density_range, max_neighbour_growth;
+adapt_dt, output_every, allow_dt_above_limit; ``[guards]`` density_range, max_neighbour_growth;
 ``[output]`` file.
 """
 from __future__ import annotations
@@ -215,6 +215,14 @@ class Scene:
         return None
 
     @property
+    def adapt_dt(self) -> bool:
+        """time.adapt_dt (default true, with an automatic dt only): ``jaxsph run`` lowers
+        dt to time.cfl x the limit, and runs the frame again, where a frame ends with dt
+        above the flow's time-step limit, instead of stopping."""
+        return self.auto_cfl is not None and bool(self.raw.get("time", {}).get("adapt_dt",
+                                                                               True))
+
+    @property
     def auto_cfl(self) -> float | None:
         """time.cfl where dt is automatic (dt = cfl x the smallest initial limit of
         :attr:`limits`, then lowered to whole steps a frame), else None."""
@@ -292,6 +300,7 @@ class Scene:
         out.setdefault("time", {}).update(dt=self.dt, steps_per_frame=self.steps_per_frame,
                                           n_frames=self.n_frames)
         out["time"].pop("cfl", None)  # folded into dt (and refused beside a numeric dt)
+        out["time"].pop("adapt_dt", None)  # (refused beside a numeric dt too)
         out["resolved"] = {"particles": self.n_particles, "h_max": c.h_max,
                            "terms": list(c.effects),
                            "limits": {k: v for k, v in self.limits.items()
@@ -706,6 +715,12 @@ def _build(raw: dict, file: str) -> Scene:
                             f"limit); with dt = {dt_given:g} given it has no effect: drop "
                             f"one of the two")
     cfl = tt.get("cfl", float, 1.0, positive=True)
+    if "adapt_dt" in tt.data and dt_given != "auto":
+        raise tt.err("adapt_dt", f"adapt_dt lowers the automatic time step where the flow's "
+                                 f"limit falls below it; with dt = {dt_given:g} given the "
+                                 f"run keeps it (and stops where it is above the limit): "
+                                 f"drop one of the two")
+    tt.get("adapt_dt", bool, True)  # read through Scene.adapt_dt
     out_every = tt.get("output_every", float, t_end / 20.0, positive=True)
     allow = tt.get("allow_dt_above_limit", bool, False)
     if cfl > 1.0 and not allow:  # dt = cfl x the smallest limit: above 1 is above it

@@ -69,6 +69,13 @@ FLAGS[DT_LIMIT] = "dt above a time-step limit of the flow"
 #: reverse-mode memory schemes of :func:`make_chunk` / :func:`make_rollout`
 CHECKPOINTS = ("none", "step", "block", "nested")
 
+#: An automatic dt is lowered at most this many times for one frame (the limit fell again
+#: in each rerun: a flow running away, not developing); the run then stops as it would
+#: without lowering.
+MAX_DT_LOWERINGS = 4
+#: ... and never below this fraction of the run's first dt.
+DT_FLOOR = 1e-3
+
 #: A run's neighbour list never grows beyond this many times its initial need (the
 #: fullest row, dense; all pairs, sparse), by EOS family; one at that ceiling that
 #: overflows stops the run (particles clumping; the rule and its measurements:
@@ -553,7 +560,7 @@ class Simulation:
                  step0: int = 0, t0: float = 0.0, resume: Optional[dict] = None,
                  check_dt: bool = False, dt_tolerance: float = 0.0, debug: bool = False,
                  max_neighbour_growth: Optional[float] = None,
-                 dt_basis: Optional[float] = None):
+                 dt_basis: Optional[float] = None, adapt_cfl: Optional[float] = None):
         """``check_dt``: after every frame (every step with ``debug``) re-evaluate the
         time-step criteria (:func:`jaxsph.timestep.limiting_particles`) for the current
         flow and stop with a :class:`SimulationError` when dt exceeds the smallest
@@ -566,7 +573,11 @@ class Simulation:
         compressible ``tait`` and ``linear``, 32 for gases).  Raise it for a physical
         compression beyond that (an implosion).  ``dt_basis``: where dt is automatic,
         the smallest time-step limit of the initial state it was set from (dt = time.cfl
-        x dt_basis): the time-step stop then says which time.cfl meets the limit."""
+        x dt_basis): the time-step stop then says which time.cfl meets the limit.
+        ``adapt_cfl`` (with ``check_dt``; ``jaxsph run`` passes time.cfl where dt is
+        automatic): where a frame ends with dt above the limit, the frame is run again
+        from its start with dt lowered to ``adapt_cfl`` x that limit (:meth:`_lower_dt`)
+        instead of stopping; dt is never raised again."""
         if debug:
             cfg = cfg.replace(rebuild_every=1)
         from .rhs import check_config
@@ -578,7 +589,7 @@ class Simulation:
                              f"{steps_per_frame // cfg.rebuild_every * cfg.rebuild_every} "
                              f"steps and said {steps_per_frame})")
         self.check_dt, self.dt_tolerance, self.debug = check_dt, dt_tolerance, debug
-        self.dt_basis = dt_basis
+        self.dt_basis, self.adapt_cfl = dt_basis, adapt_cfl
         self.cfg, self.params = cfg, params
         why = check_h_factor(float(params.h_factor), cfg)
         if why:
@@ -606,6 +617,13 @@ class Simulation:
         self.search = neighbours.make(cfg, capacity_multiplier=self._cap_mult)
         self.stats = RunStats()
         self.step0, self.t0 = step0, t0
+        self.dt = t_frame / steps_per_frame  # exact in float64 (params.dt may be float32)
+        self._anchor = (step0, t0)  # (step, time) from which self.dt holds
+        self.dt_floor, self._spf0, self._lowered = DT_FLOOR * self.dt, steps_per_frame, 0
+        self.dt_changes = []  # (step, time, old dt, new dt, criterion) of each lowering
+        if resume is not None and "steps_per_frame" in resume:  # a lowered dt goes on
+            self._set_spf(int(resume["steps_per_frame"]))
+            self._anchor = (int(resume["dt_since_step"]), float(resume["dt_since_time"]))
         n = state.n
         if resume is None:
             nb = self.search.allocate(state.x)
@@ -631,6 +649,40 @@ class Simulation:
             self.carry = carry_from_arrays(self.carry, resume["carry"])
         self._compile()
 
+    def _time(self, step) -> float:
+        """The time of ``step``: steps of self.dt since the last change of dt."""
+        s0, t0 = self._anchor
+        return t0 + (step - s0) * self.dt
+
+    def _set_spf(self, spf: int):
+        """``spf`` steps a frame: dt = t_frame / spf, in params.dt too."""
+        self.spf, self.dt = spf, self.t_frame / spf
+        self.params = dataclasses.replace(
+            self.params, dt=jnp.asarray(self.dt, jnp.asarray(self.params.dt).dtype))
+
+    def _can_lower(self, limit) -> bool:
+        """May dt be lowered to adapt_cfl x ``limit`` (where dt is automatic, at most
+        MAX_DT_LOWERINGS times a frame, not below DT_FLOOR x the first dt)?"""
+        return (self.adapt_cfl is not None and self._lowered < MAX_DT_LOWERINGS
+                and self.adapt_cfl * limit >= self.dt_floor)
+
+    def _lower_dt(self, step, limit, crit):
+        """dt for the frame from ``step`` at adapt_cfl x ``limit`` (the limit of the
+        frame's end, which dt went past), whole blocks a frame; the chunk recompiled."""
+        k = self.cfg.rebuild_every
+        spf, _, _ = plan_steps(self.t_frame, self.adapt_cfl * limit, k)
+        spf = max(spf, self.spf + k)  # (rounding cannot leave dt where it was)
+        old, t = self.dt, self._time(step)
+        self._anchor = (step, t)
+        self._set_spf(spf)
+        self.dt_changes.append((step, t, old, self.dt, crit))
+        self.log(f"jaxsph: t = {t:.6g}: dt {old:.4g} went past the {crit} time-step limit "
+                 f"{limit:.4g} in the frame from step {step}; running it again with dt "
+                 f"{self.dt:.4g} (time.cfl {self.adapt_cfl:g} x the limit, {spf} steps a "
+                 f"frame)")
+        if not self.debug:  # (debug runs one-step calls, dt a traced argument)
+            self._compile()
+
     def _compile(self):
         t = _time.perf_counter()
         n_blocks = 1 if self.debug else self.spf // self.cfg.rebuild_every
@@ -655,7 +707,13 @@ class Simulation:
                 "capacity_multiplier": float(self._cap_mult),
                 "cell_list_capacity": -1 if cl is None else int(cl),
                 "initial_occupancy": int(self.initial_occupancy),
-                "step": int(getattr(self, "step", self.first_step))}
+                "step": int(getattr(self, "step", self.first_step)),
+                # a lowered dt (automatic dt, adapt_cfl): the frame's steps and the step
+                # and time it holds from, so that a resume takes the same steps
+                **({} if self.spf == self._spf0 else {
+                    "steps_per_frame": int(self.spf), "dt": float(self.dt),
+                    "dt_since_step": int(self._anchor[0]),
+                    "dt_since_time": float(self._anchor[1])})}
 
     def _restore_nbrs(self, resume):
         ref = np.asarray(resume["nbrs"]["reference_position"])
@@ -674,8 +732,9 @@ class Simulation:
 
     def run(self, writer: Optional[Callable] = None, progress: Optional[Callable] = None,
             write_initial: bool = True):
-        dt = self.t_frame / self.spf  # exact in float64 (params.dt may be float32)
+        dt = self.dt
         step = self.first_step
+        self._lowered = 0  # lowerings of dt in the frame in progress
         if writer and write_initial:
             writer(self._folded(self.carry.state), self.aux(self.carry.state), self.t0, step)
         t_start = _time.perf_counter()
@@ -714,17 +773,26 @@ class Simulation:
             if flags:
                 bad_state = carry.state if self.debug else self._replay(step, int(first_bad))
                 self._fail(bad_state, flags, int(first_bad), dt, fallback=carry.state)
+            limit = None
+            if self.check_dt:
+                limit = self._dt_limit(carry)
+                crit, (lim, _, _) = limit
+                if dt > lim * (1.0 + self.dt_tolerance) and self._can_lower(lim):
+                    self._lower_dt(step, lim, crit)
+                    dt, self._lowered = self.dt, self._lowered + 1
+                    continue  # the frame again, from its start
             self.carry, self.nbrs = carry, nbrs
             step += self.spf
             self.step = step  # the step reached (checkpoint())
             frame += 1
             self._frame_reallocs = 0
             self.stats.steps += self.spf
-            t = self.t0 + (step - self.step0) * dt
+            t = self._time(step)
             if writer:
                 writer(self._folded(self.carry.state), self.aux(self.carry.state), t, step)
             if self.check_dt:
-                self._check_dt(self.carry, dt, step)
+                self._check_dt(self.carry, dt, step, limit)
+            self._lowered = 0
             if progress:
                 el = _time.perf_counter() - t_start
                 rate = self.stats.steps / el if el > 0 else float("nan")
@@ -743,20 +811,30 @@ class Simulation:
             if int(flags):
                 break
             if self.check_dt:
-                self._check_dt(carry, dt, step + i + 1)
+                limit = self._dt_limit(carry)
+                if dt > limit[1][0] * (1.0 + self.dt_tolerance) and self._can_lower(
+                        limit[1][0]):
+                    break  # run() lowers dt and runs the frame again
+                self._check_dt(carry, dt, step + i + 1, limit)
         return carry, nbrs, flags, first_bad
 
-    def _check_dt(self, carry, dt, step):
-        """Raise SimulationError if dt is above a time-step limit of ``carry``'s flow."""
+    def _dt_limit(self, carry):
+        """(criterion, (limit, particle, its quantities)) of the smallest time-step limit
+        of ``carry``'s flow (:func:`jaxsph.timestep.limiting_particles`)."""
         from . import timestep
         lim = timestep.limiting_particles(carry.state, self.params, carry.rates, carry.aux,
                                           self.cfg)
         crit = min(lim, key=lambda k: lim[k][0])
-        limit, i, qty = lim[crit]
+        return crit, lim[crit]
+
+    def _check_dt(self, carry, dt, step, limit=None):
+        """Raise SimulationError if dt is above a time-step limit of ``carry``'s flow
+        (``limit``: :meth:`_dt_limit` of it, when already computed)."""
+        crit, (limit, i, qty) = limit or self._dt_limit(carry)
         self.stats.max_dt_ratio = max(self.stats.max_dt_ratio, dt / limit)
         if not dt > limit * (1.0 + self.dt_tolerance):
             return
-        t = self.t0 + (step - self.step0) * dt
+        t = self._time(step)
         pos = np.array2string(np.asarray(carry.state.x)[i], precision=4)
         vmax = float(np.max(np.linalg.norm(np.asarray(carry.state.v), axis=1)))
         nums = ", ".join(f"{q} = {v:.4g}" for q, v in qty.items())
@@ -772,6 +850,10 @@ class Simulation:
         cfl x ``dt_basis``, then lowered to whole steps a frame; a factor on the old cfl,
         measured against that lowered dt, could give the same dt again), else a time.dt."""
         room = "leave room, as the limit can fall further while the flow develops"
+        if self._lowered:
+            room += (f"; dt was lowered {self._lowered} time(s) for this frame and the "
+                     f"limit fell below it again each time: the flow is running away, "
+                     f"not just speeding up")
         if self.dt_basis is not None:
             return (f"set time.cfl = {round_down(limit / self.dt_basis, 3):.3g} or lower "
                     f"(dt = cfl x {self.dt_basis:.4g}, the smallest limit at the start; "
@@ -866,7 +948,7 @@ class Simulation:
         self._cap_mult, self.search, self.nbrs = mult, search, nb
         self.stats.capacity = int(nb.idx.shape[-1])
         where = "" if at_step is None else (
-            f" at step {at_step} (t = {self.t0 + (at_step - self.step0) * dt:.6g})")
+            f" at step {at_step} (t = {self._time(at_step):.6g})")
         held = (f"{old_cells} particles per cell" if kind == "cell list" else
                 f"capacity {old}")
         unit = "neighbours per particle" if dense else "pairs"
@@ -889,7 +971,7 @@ class Simulation:
         else:
             state = self._replay(frame_start, at_step)
         rows = neighbours.row_counts(search.allocate(state.x), n)
-        t = self.t0 + (at_step - self.step0) * dt
+        t = self._time(at_step)
         ref = self.initial_occupancy
         order = np.argsort(-rows, kind="stable")[:5]
         x, rho = np.asarray(state.x), np.asarray(state.rho)
@@ -958,7 +1040,7 @@ class Simulation:
         moved[np.asarray(after.kind) != 0] = 0.0
         i = int(np.argmax(moved))
         speed = float(np.linalg.norm(np.asarray(after.v)[i]))
-        t = self.t0 + (first_bad - self.step0) * dt
+        t = self._time(first_bad)
         pos = np.array2string(np.asarray(after.x)[i], precision=4)
         shift = ""
         if "shifting" in self.cfg.effects and moved[i] > 2.0 * speed * dt:
@@ -1042,7 +1124,7 @@ class Simulation:
             state, bad = fallback, self._bad_particles(fallback, flags)
         idx = np.flatnonzero(bad)[:10]
         pos = np.asarray(state.x)[idx]
-        t = self.t0 + (first_bad - self.step0) * dt
+        t = self._time(first_bad)
         extra = [f" ({why})" if why else "" for why in self._reasons(state, idx, flags)]
         plist = "; ".join(f"#{i} at {np.array2string(p, precision=4)}{e}"
                           for i, p, e in zip(idx, pos, extra))

@@ -259,6 +259,10 @@ ROWS = [
     ("cfl-beside-dt", S("time.dt=1e-4", "time.cfl=0.5"), None,
      "{scene}: time.cfl: cfl scales the automatic time step (dt = cfl x the smallest "
      "limit); with dt = 0.0001 given it has no effect"),
+    ("adapt-dt-beside-dt", S("time.dt=1e-4", "time.adapt_dt=true"), None,
+     "{scene}: time.adapt_dt: adapt_dt lowers the automatic time step where the flow's "
+     "limit falls below it; with dt = 0.0001 given the run keeps it"),
+    ("adapt-dt-not-bool", S("time.adapt_dt=1"), None, "{scene}: time.adapt_dt: expected"),
     # 12-22 probe: a second argument of a one-argument function was NumPy's out= (it
     # overwrote the coordinates: particles moved, exit 0); big powers hung or overflowed
     ("expr-out-argument", S('block.0.density="1+0*sqrt(x, x)"'), None,

@@ -131,9 +131,11 @@ def test_symmetric_energy_fails_on_the_strong_shock(dx):
 
 def test_dt_recheck_stops_the_strong_shock(tmp_path, capsys):
     """At cfl 0.5 (dt from the initial state) dt exceeds the Monaghan limit once the
-    shocked gas forms: the run stops with the numbers, keeping the frames before."""
+    shocked gas forms: with time.adapt_dt = false the run stops with the numbers, keeping
+    the frames before."""
     out = tmp_path / "s.h5"
     rc = main(["run", STRONG, "--out", str(out), "--quiet", "--set", "time.cfl=0.5",
+               "--set", "time.adapt_dt=false",
                "--set", "block.0.dx=0.005", "--set", "block.1.dx=0.005"])
     err = [ln for ln in capsys.readouterr().err.strip().splitlines()
            if not ln.lstrip().startswith(("/", "self.search"))]  # a RuntimeWarning if shown
@@ -242,3 +244,44 @@ def test_variable_h_strong_compression_each_symmetrisation(symm):
                              "block.1.dx=0.005", "sph.h_max_factor=40.0"], check_dt=True)
     _closed_and_positive(frames, 1e-4)
     _rare_collision_checks(frames, {"rare": 0.01, "coll": 0.1, "star": 0.02})
+
+
+def test_an_automatic_dt_is_lowered_where_the_flow_tightens_its_limit(tmp_path, capsys):
+    """The run of the test above with time.adapt_dt at its default: the frame that ends
+    with dt above the limit is run again from its start with dt = time.cfl x that limit
+    (whole steps a frame), and the run goes on; the frames keep their times, every
+    written frame meets its limit, and a resume after the lowering takes the same steps
+    as the run that did not stop (bit for bit)."""
+    import re
+    sets = [a for x in ("time.cfl=0.5", "block.0.dx=0.005", "block.1.dx=0.005")
+            for a in ("--set", x)]
+    whole = tmp_path / "whole.h5"
+    assert main(["run", STRONG, "--out", str(whole), "--t-end", "0.003", *sets]) == 0
+    err = capsys.readouterr().err
+    lowered = re.search(r"t = ([0-9.e+-]+): dt ([0-9.e+-]+) went past the (\w+) time-step "
+                        r"limit ([0-9.e+-]+) in the frame from step (\d+); running it again "
+                        r"with dt ([0-9.e+-]+) \(time.cfl 0.5 x the limit, (\d+) steps a "
+                        r"frame\)", err)
+    assert lowered, err
+    t, dt0, crit, limit, step, dt1, spf = lowered.groups()
+    spf0 = load(STRONG, sets[1::2]).steps_per_frame
+    assert crit == "cfl_viscous" and float(dt0) > float(limit)
+    assert float(dt1) <= 0.5 * float(limit) * (1 + 1e-3)
+    assert float(dt1) == pytest.approx(0.001 / int(spf), rel=1e-3)
+    ratio = float(re.search(r"largest dt / time-step limit ([0-9.]+); dt lowered 1 time",
+                            err).group(1))
+    assert ratio <= 1.0
+    d = output.read(whole)
+    np.testing.assert_allclose(d["time"], [0.0, 0.001, 0.002, 0.003], rtol=0, atol=1e-15)
+    assert np.diff(d["step"]).tolist() == [spf0, int(spf), int(spf)]
+    assert int(step) == spf0 and np.all(np.isfinite(d["position"]))
+    # stop after the lowering, resume: the same last frame as the run through
+    part = tmp_path / "part.h5"
+    assert main(["run", STRONG, "--out", str(part), "--t-end", "0.002", "--quiet", *sets]) == 0
+    assert main(["run", STRONG, "--resume", str(part), "--t-end", "0.003", "--quiet",
+                 *sets]) == 0
+    r = output.read(part)
+    assert r["step"].tolist() == d["step"].tolist()
+    np.testing.assert_array_equal(r["time"], d["time"])
+    for key in ("position", "velocity", "density", "energy"):
+        np.testing.assert_array_equal(r[key][-1], d[key][-1], err_msg=key)
