@@ -138,11 +138,20 @@ def _info(sc) -> str:
         f"constants    {_constants(sc)}",
         *_initial_lines(sc),
         f"time         t_end {sc.t_end:.6g}, {_frames(sc.n_frames)}, {sc.steps_per_frame} steps per "
-        f"frame, dt {sc.dt:.6g}",
+        f"frame, dt {sc.dt:.6g}" + _dt_rule(sc),
         "dt limits    " + ", ".join(f"{k} {v:.6g}" for k, v in sc.limits.items()
                                     if math.isfinite(v)),
     ]
     return "\n".join(lines)
+
+
+def _dt_rule(sc) -> str:
+    """How the run treats its dt, for ``jaxsph info``."""
+    if sc.auto_cfl is None:
+        return " (given)"
+    lower = ("; lowered where the flow's limit falls below it" if sc.adapt_dt and
+             sc.check_dt else "")
+    return f" (cfl {sc.auto_cfl:g} x the smallest limit{lower})"
 
 
 #: terms that come in forms, and the Config field that picks one
