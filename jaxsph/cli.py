@@ -551,7 +551,7 @@ def _resume_dict(ck):
                                    ("rebuild_every", "capacity_multiplier",
                                     "cell_list_capacity")},
             # a run whose automatic dt was lowered (Simulation(adapt_cfl=...))
-            **{k: attrs[k] for k in ("steps_per_frame", "dt", "dt_since_step",
+            **{k: attrs[k] for k in ("steps_per_frame", "dt", "t_frame", "dt_since_step",
                                      "dt_since_time") if k in attrs},
             # files written before the clumping bound's reference was kept lack it
             "initial_occupancy": int(attrs.get("initial_occupancy", -1))}

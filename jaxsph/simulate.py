@@ -575,9 +575,10 @@ class Simulation:
         the smallest time-step limit of the initial state it was set from (dt = time.cfl
         x dt_basis): the time-step stop then says which time.cfl meets the limit.
         ``adapt_cfl`` (with ``check_dt``; ``jaxsph run`` passes time.cfl where dt is
-        automatic): where a frame ends with dt above the limit, the frame is run again
-        from its start with dt lowered to ``adapt_cfl`` x that limit (:meth:`_lower_dt`)
-        instead of stopping; dt is never raised again."""
+        automatic): where a frame ends with dt above the limit (with ``debug``: where a
+        step does), the frame is run again from its start with dt lowered to
+        ``adapt_cfl`` x that limit (:meth:`_lower_dt`) instead of stopping; dt is never
+        raised again.  A guard that fires in the same frame stops the run first."""
         if debug:
             cfg = cfg.replace(rebuild_every=1)
         from .rhs import check_config
@@ -621,8 +622,11 @@ class Simulation:
         self._anchor = (step0, t0)  # (step, time) from which self.dt holds
         self.dt_floor, self._spf0, self._lowered = DT_FLOOR * self.dt, steps_per_frame, 0
         self.dt_changes = []  # (step, time, old dt, new dt, criterion) of each lowering
-        if resume is not None and "steps_per_frame" in resume:  # a lowered dt goes on
-            self._set_spf(int(resume["steps_per_frame"]))
+        if resume is not None and "steps_per_frame" in resume:  # a lowered dt goes on,
+            # as stored: a new t_end can move t_end / n_frames (and so t_frame / spf) by
+            # an ulp, and the resumed steps would not be the ones the run would have taken
+            self.t_frame = float(resume.get("t_frame", t_frame))
+            self._set_spf(int(resume["steps_per_frame"]), float(resume["dt"]))
             self._anchor = (int(resume["dt_since_step"]), float(resume["dt_since_time"]))
         n = state.n
         if resume is None:
@@ -654,11 +658,10 @@ class Simulation:
         s0, t0 = self._anchor
         return t0 + (step - s0) * self.dt
 
-    def _set_spf(self, spf: int):
-        """``spf`` steps a frame: dt = t_frame / spf, in params.dt too."""
-        self.spf, self.dt = spf, self.t_frame / spf
-        self.params = dataclasses.replace(
-            self.params, dt=jnp.asarray(self.dt, jnp.asarray(self.params.dt).dtype))
+    def _set_spf(self, spf: int, dt: Optional[float] = None):
+        """``spf`` steps a frame: dt = t_frame / spf (or ``dt``), in params.dt too."""
+        self.spf, self.dt = spf, self.t_frame / spf if dt is None else dt
+        self.params = self.params.replace(dt=self.dt)
 
     def _can_lower(self, limit) -> bool:
         """May dt be lowered to adapt_cfl x ``limit`` (where dt is automatic, at most
@@ -712,6 +715,7 @@ class Simulation:
                 # and time it holds from, so that a resume takes the same steps
                 **({} if self.spf == self._spf0 else {
                     "steps_per_frame": int(self.spf), "dt": float(self.dt),
+                    "t_frame": float(self.t_frame),
                     "dt_since_step": int(self._anchor[0]),
                     "dt_since_time": float(self._anchor[1])})}
 
@@ -850,7 +854,11 @@ class Simulation:
         cfl x ``dt_basis``, then lowered to whole steps a frame; a factor on the old cfl,
         measured against that lowered dt, could give the same dt again), else a time.dt."""
         room = "leave room, as the limit can fall further while the flow develops"
-        if self._lowered:
+        if self.adapt_cfl is not None and self.adapt_cfl * limit < self.dt_floor:
+            room += (f"; an automatic dt is not lowered below {DT_FLOOR:g} x the run's "
+                     f"first dt ({self.dt_floor:.4g}): the flow is running away, not just "
+                     f"speeding up")
+        elif self._lowered:
             room += (f"; dt was lowered {self._lowered} time(s) for this frame and the "
                      f"limit fell below it again each time: the flow is running away, "
                      f"not just speeding up")

@@ -285,3 +285,20 @@ def test_an_automatic_dt_is_lowered_where_the_flow_tightens_its_limit(tmp_path, 
     np.testing.assert_array_equal(r["time"], d["time"])
     for key in ("position", "velocity", "density", "energy"):
         np.testing.assert_array_equal(r[key][-1], d[key][-1], err_msg=key)
+    # a resume keeps the stored dt and frame length: another t_end can move t_end /
+    # n_frames by an ulp (0.00225 / 3 is 0.00075 less one), and t_frame / spf with it,
+    # past what the scene's own dt repairs (cli._with_file_dt; a review, 12-24)
+    from jaxsph.cli import _resume_dict
+    from jaxsph.output import read_checkpoint
+    ck = read_checkpoint(part)
+    attrs = ck["attrs"]
+    sc = load(STRONG, sets[1::2])
+    t_frame = float(np.nextafter(attrs["t_frame"], 0.0))
+    sim = Simulation(sc.cfg, sc.state, sc.params.replace(dt=t_frame / sc.steps_per_frame),
+                     t_frame=t_frame, n_frames=1, steps_per_frame=sc.steps_per_frame,
+                     resume=_resume_dict(ck), check_dt=True, adapt_cfl=0.5,
+                     log=lambda m: None)
+    assert t_frame / attrs["steps_per_frame"] != attrs["dt"]
+    assert (sim.dt, sim.t_frame, sim.spf) == (attrs["dt"], attrs["t_frame"],
+                                              attrs["steps_per_frame"])
+    assert float(sim.params.dt) == attrs["dt"]
