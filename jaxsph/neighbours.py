@@ -87,7 +87,7 @@ class NeighbourSearch:
     cell_list_fns: object = None  # the one cell list every allocation carries (see allocate)
     build: object = None  # build(x_shifted, nbrs) -> nbrs: the dense rebuild
     threshold_sq: float = 0.0  # (skin/4)^2: update rebuilds past this squared move
-    allocator: object = None  # allocate(x_shifted) -> nbrs: jax-md's dense allocate, compiled
+    allocator: object = None  # allocate(x_shifted) -> nbrs: jax-md's allocate, compiled
 
     def shift(self, x):
         return x - jnp.asarray(self.origin, x.dtype)
@@ -233,13 +233,20 @@ def _make(cfg, capacity_multiplier: float) -> NeighbourSearch:
         build = dense_build(disp, ((r_list - thr) + thr) ** 2, cfg.dim, cells is not None)
         allocator = dense_allocator(build, fns.update, cells, jnp.asarray(box),
                                     (r_list - thr) + thr, capacity_multiplier)
+    elif cfg.neighbour_format == "sparse":
+        allocator = dense_allocator(None, fns.update, cells, jnp.asarray(box),
+                                    (r_list - thr) + thr, capacity_multiplier, sparse=True)
     return NeighbourSearch(fns, cell_origin(cfg), cfg, make_fns(0.0), cells,
                            build, float((np.float32(thr) / np.float32(2)) ** 2), allocator)
 
 
-def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multiplier: float):
+def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multiplier: float,
+                    sparse: bool = False):
     """allocate(x) -> nbrs: jax-md's dense ``allocate`` (same rows, capacities and error
-    bits), in two compiled programs.
+    bits), in two compiled programs.  ``sparse=True``: its sparse (2, M) ``allocate``,
+    the pairs from jax-md's own update of a list as wide as the candidates (``build``
+    unused), cut to the capacity jax-md gives (int(pairs * multiplier), capped at the
+    candidates and at N (N - 1)).
 
     jax-md's allocate runs its cell list eagerly, op by op, because the cell capacity
     is data-dependent: some 30 primitives, each compiled on its first use at a new
@@ -265,9 +272,12 @@ def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multip
             cell = jnp.sum(ids * hash_mult, axis=1)
             return jnp.max(jax.ops.segment_sum(jnp.ones_like(cell), cell, count))
 
+    if sparse:
+        fmt = partition.NeighborListFormat.Sparse
+
     @jax.jit
     def allocate_rows(x, nbrs):
-        return build(x, nbrs)
+        return update_fn(x, nbrs) if sparse else build(x, nbrs)
 
     def allocate(x):
         n, dim = x.shape
@@ -276,14 +286,22 @@ def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multip
             cell_cap = int(int(filling(x)) * capacity_multiplier)
             width = cell_cap * 3 ** dim
         err = partition.PartitionError(jnp.zeros((), jnp.uint8))
+        # jax-md's candidates: N per row without a cell list, 3^d cells' capacity with one
+        shape = (2, n * (width if cells is not None else n)) if sparse else (n, min(width, n))
+        # (sparse: a reference half a box away, so that jax-md's update rebuilds)
+        ref = x + 0.5 * jnp.asarray(box, x.dtype) if sparse else x
         wide = partition.NeighborList(
-            jnp.full((n, min(width, n)), n, jnp.int32), x, err, cell_cap, n, fmt,
+            jnp.full(shape, n, jnp.int32), ref, err, cell_cap, shape[-1] if sparse else n, fmt,
             None if cells is None else cutoff, cells, update_fn)
         with quiet():
             wide = allocate_rows(x, wide)
         idx = np.asarray(wide.idx)
-        occ = int(np.max(np.sum(idx < n, axis=1), initial=0))
-        cap = min(int(occ * capacity_multiplier), width, n - 1)
+        if sparse:
+            occ = int(np.sum(idx[0] < n))
+            cap = min(int(occ * capacity_multiplier), shape[-1], n * (n - 1))
+        else:
+            occ = int(np.max(np.sum(idx < n, axis=1), initial=0))
+            cap = min(int(occ * capacity_multiplier), width, n - 1)
         code = int(wide.error.code) | (int(pec.NEIGHBOR_LIST_OVERFLOW) if occ > cap else 0)
         return wide.set(idx=jnp.asarray(idx[:, :cap]), max_occupancy=cap,
                         error=partition.PartitionError(jnp.asarray(code, jnp.uint8)))

@@ -228,14 +228,16 @@ def test_dense_build_is_jax_mds_update(dim, periodic, x64, h):
     (2, (True, True), False, 0.05, 1.25), (2, (False, True), True, 0.05, 2.0),
     (3, (False, True, False), False, 0.08, 1.25),
     (1, (False,), True, 0.01, 1.25), (2, (True, False), False, 0.2, 1.5)])  # all pairs
-def test_dense_allocate_is_jax_mds_allocate(dim, periodic, x64, h, mult):
-    """The dense allocation (compiled, neighbours.dense_allocator) gives jax-md's own
-    eager ``allocate`` bit for bit: rows, capacity, cell-list capacity, cell size and
-    error bits, with clustered particles (uneven cells) and a raised multiplier."""
+@pytest.mark.parametrize("fmt", ["dense", "sparse"])
+def test_dense_allocate_is_jax_mds_allocate(dim, periodic, x64, h, mult, fmt):
+    """The dense and sparse allocations (compiled, neighbours.dense_allocator) give
+    jax-md's own eager ``allocate`` bit for bit: rows (pairs), capacity, cell-list
+    capacity, cell size and error bits, with clustered particles (uneven cells) and a
+    raised multiplier."""
     rng = np.random.default_rng(2 + dim)
     n = 500
     cfg = cfg_for(dim=dim, lo=0.0, hi=1.0, h=h, periodic=periodic,
-                  neighbour_format="dense", skin=0.02,
+                  neighbour_format=fmt, skin=0.02,
                   dtype="float64" if x64 else "float32")
     dt = jnp.float64 if x64 else jnp.float32
     x = rng.uniform(0, 1, (n, dim))
