@@ -227,26 +227,23 @@ def _make(cfg, capacity_multiplier: float) -> NeighbourSearch:
                                                        capacity_multiplier)
     thr = 0.5 * cfg.skin
     fns = make_fns(thr)
-    build = allocator = None
-    if cfg.neighbour_format == "dense":
-        # jax-md's own cut-off arithmetic, so both builds list the same pairs
-        build = dense_build(disp, ((r_list - thr) + thr) ** 2, cfg.dim, cells is not None)
-        allocator = dense_allocator(build, fns.update, cells, jnp.asarray(box),
-                                    (r_list - thr) + thr, capacity_multiplier)
-    elif cfg.neighbour_format == "sparse":
-        allocator = dense_allocator(None, fns.update, cells, jnp.asarray(box),
-                                    (r_list - thr) + thr, capacity_multiplier, sparse=True)
+    build = None
+    cut = (r_list - thr) + thr  # jax-md's own cut-off arithmetic: the builds list its pairs
+    sparse = cfg.neighbour_format == "sparse"
+    if not sparse:
+        build = dense_build(disp, cut ** 2, cfg.dim, cells is not None)
+    # the sparse pairs: jax-md's own update of a list as wide as the candidates
+    allocator = compiled_allocator(fns.update if sparse else build, fns.update, cells,
+                                   jnp.asarray(box), cut, capacity_multiplier, sparse)
     return NeighbourSearch(fns, cell_origin(cfg), cfg, make_fns(0.0), cells,
                            build, float((np.float32(thr) / np.float32(2)) ** 2), allocator)
 
 
-def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multiplier: float,
-                    sparse: bool = False):
+def compiled_allocator(rows, update_fn, cells, box, cutoff: float,
+                       capacity_multiplier: float, sparse: bool = False):
     """allocate(x) -> nbrs: jax-md's dense ``allocate`` (same rows, capacities and error
-    bits), in two compiled programs.  ``sparse=True``: its sparse (2, M) ``allocate``,
-    the pairs from jax-md's own update of a list as wide as the candidates (``build``
-    unused), cut to the capacity jax-md gives (int(pairs * multiplier), capped at the
-    candidates and at N (N - 1)).
+    bits), in two compiled programs; ``sparse=True``: its sparse (2, M) one, capped at
+    N (N - 1) pairs.  ``rows(x, nbrs)`` fills a list as wide as the candidates.
 
     jax-md's allocate runs its cell list eagerly, op by op, because the cell capacity
     is data-dependent: some 30 primitives, each compiled on its first use at a new
@@ -254,10 +251,10 @@ def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multip
     functions made anew for every search.  Here the largest cell filling (jax-md's own
     ``count_cell_filling``) is one program; the capacities follow on the host as
     jax-md computes them (int(filling * multiplier); int(occupancy * multiplier),
-    capped at the candidates and at N - 1), and the rows come from ``build`` at the
+    capped at the candidates and at N - 1), and the rows come from ``rows`` at the
     candidates' full width, cut to that capacity."""
     pec = partition.PartitionErrorCode
-    fmt = partition.NeighborListFormat.Dense
+    fmt = partition.NeighborListFormat.Sparse if sparse else partition.NeighborListFormat.Dense
     if cells is not None:
         # jax-md's count_cell_filling(x, box, cell size), its constants evaluated here
         dim = box.shape[0]
@@ -272,12 +269,7 @@ def dense_allocator(build, update_fn, cells, box, cutoff: float, capacity_multip
             cell = jnp.sum(ids * hash_mult, axis=1)
             return jnp.max(jax.ops.segment_sum(jnp.ones_like(cell), cell, count))
 
-    if sparse:
-        fmt = partition.NeighborListFormat.Sparse
-
-    @jax.jit
-    def allocate_rows(x, nbrs):
-        return update_fn(x, nbrs) if sparse else build(x, nbrs)
+    allocate_rows = jax.jit(rows)
 
     def allocate(x):
         n, dim = x.shape

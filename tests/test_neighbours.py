@@ -230,7 +230,7 @@ def test_dense_build_is_jax_mds_update(dim, periodic, x64, h):
     (1, (False,), True, 0.01, 1.25), (2, (True, False), False, 0.2, 1.5)])  # all pairs
 @pytest.mark.parametrize("fmt", ["dense", "sparse"])
 def test_dense_allocate_is_jax_mds_allocate(dim, periodic, x64, h, mult, fmt):
-    """The dense and sparse allocations (compiled, neighbours.dense_allocator) give
+    """The dense and sparse allocations (compiled, neighbours.compiled_allocator) give
     jax-md's own eager ``allocate`` bit for bit: rows (pairs), capacity, cell-list
     capacity, cell size and error bits, with clustered particles (uneven cells) and a
     raised multiplier."""
