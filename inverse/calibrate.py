@@ -196,8 +196,9 @@ def calibrate(loss_fn: Callable, theta0: dict, *, transforms: dict | None = None
     tr = {n: (transforms or {}).get(n) or _IDENTITY for n in names}
     dtype = jnp.result_type(float)
     z = {n: tr[n].inverse(jnp.asarray(theta0[n], dtype)) for n in names}
-    for n in names:  # a start next to a bound: d theta/dz ~ 0 (float32: z = +-inf)
-        slope = float(jax.grad(lambda v: tr[n].forward(v))(z[n]))
+    for n in names:  # a start next to a bound: d theta/dz ~ 0 (float32: z = +-inf); the
+        # slope's sign is the transform's (an upper bound alone: theta = hi - softplus(z))
+        slope = abs(float(jax.grad(lambda v: tr[n].forward(v))(z[n])))
         if math.isnan(float(z[n])) or not math.isfinite(float(theta0[n])):
             raise StartError(f"{n}: the initial value {theta0[n]!r} is outside its bounds "
                              f"(the transform has no inverse there)")

@@ -259,6 +259,21 @@ def test_a_line_search_trial_that_trips_a_guard_is_too_long():
     assert all(h["a"] <= 1.8 for h in fit.history)
     assert fit.theta["a"] > 1.5 and fit.loss < 0.25
 
+@pytest.mark.parametrize("lower, upper, start, best", [(None, 1.5, 0.0, 1.0),
+                                                      (0.5, None, 3.0, 1.0),
+                                                      (None, 1.5, 1.4999, 1.0)])
+def test_a_start_inside_a_single_bound_fits(lower, upper, start, best):
+    """A start inside an upper bound alone (theta = upper - softplus(z), whose slope is
+    negative) is a start like any other: the fit of (a - 1)^2 reaches a = 1.  Before,
+    the start check read the negative slope as 'too close to its bound' and refused it."""
+    fit = calibrate.calibrate(lambda th: ((th["a"] - 1.0) ** 2, jnp.uint8(0)), {"a": start},
+                              transforms={"a": transforms.for_bounds(lower, upper)},
+                              opt=calibrate.optimizer("lbfgs", 1.0), iterations=30,
+                              target=1e-16, log=lambda m: None)
+    assert fit.reason == "target", fit.reason
+    assert fit.theta["a"] == pytest.approx(best, abs=1e-6)
+
+
 def test_transforms_round_trip_and_respect_bounds():
     for t, vals in [(transforms.bounded(0.1, 3.0), [0.2, 1.0, 2.9]),
                     (transforms.positive(0.5), [0.6, 5.0]), (transforms.identity(), [-1.0, 2.0]),
