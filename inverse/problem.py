@@ -377,8 +377,9 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         # the state the scene file gives with these constants (a fitted c0 of a
         # hydrostatic block, a fitted gamma of a gamma-law block given its pressure)
         st = model.scene.initial_state(prm)
-        for n, (fld, shape) in perturb.items():
-            st = dataclasses.replace(st, **{fld: getattr(st, fld) + theta[n] * shape})
+        for n, (fld, shape) in perturb.items():  # in the field's dtype, as a constant is
+            f0 = getattr(st, fld)
+            st = dataclasses.replace(st, **{fld: f0 + jnp.asarray(theta[n], f0.dtype) * shape})
         return st, prm
 
     # ---- observable

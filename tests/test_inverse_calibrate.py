@@ -1070,3 +1070,17 @@ def test_a_twin_past_the_bounds_a_shape_that_is_not_finite_and_ragged_csvs_are_n
     t, z = problem.read_csv(bom, ["T", "Z"])
     np.testing.assert_array_equal(t, [0.1, 0.2])
     np.testing.assert_array_equal(z, [1.0, 2.0])
+
+
+def test_a_float32_scenes_perturbation_takes_a_float64_theta():
+    """The fit's theta is float64 where x64 is on (as in these tests); a float32 scene's
+    perturbation is added in the field's dtype, as its model constants are.  Before, the
+    perturbed v became float64 and the scan refused its carry (TypeError); a Python
+    float worked."""
+    pb = problem.load(os.path.join(ROOT, "cases", "calibrate_tg_initial_velocity.toml"),
+                      {"case.set": ["block.0.dx=0.1"]})  # the scene's own dtype, float32
+    assert pb.model.scene.state.v.dtype == jnp.float32
+    loss = jax.jit(pb.loss_fn)
+    got, flags = loss({"A": jnp.asarray(0.05, jnp.float64)})
+    want, _ = loss({"A": 0.05})
+    assert int(flags) == 0 and got.dtype == jnp.float32 and float(got) == float(want)
