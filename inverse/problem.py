@@ -573,7 +573,7 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
         except ValueError as e:  # e.g. rho or p <= 0, gamma <= 1
             raise CalibrationError(str(e), file=file, key=key) from None
         # the states must be the scene's own: else it is another problem's solution
-        _check_riemann_states(sides, x0, scene_gam, st0, fluid, cfg, file, key)
+        _check_riemann_states(sides, x0, scene_gam, st0, fluid, cfg, prm0, file, key)
         names = {"rho": "rho", "vx": "u", "p": "p", "u": "e"}
         try:
             values_ref = np.concatenate([sol[names[f]] for f in fields])
@@ -653,19 +653,30 @@ def _gradient_mode(raw, g, file) -> str:
     return mode
 
 
-def _check_riemann_states(sides, x0, gamma, st0, fluid, cfg, file, key):
-    """CalibrationError unless every fluid particle farther than 2 kappa h_max from x0
-    holds its side's [rho, u, p] (``sides``): rho and p to 1e-3 of their own size, u to
-    1e-3 of the side's sound speed sqrt(gamma p / rho).  (A median per side let a wrong
-    x0 pass, and one tolerance for all three let p = 1000 hide rho 1.9 for 1.)"""
+def _check_riemann_states(sides, x0, gamma, st0, fluid, cfg, prm, file, key):
+    """CalibrationError unless every fluid particle farther than 2 kappa h_i (its own
+    smoothing length) from x0 holds its side's [rho, u, p] (``sides``): rho and p to 1e-3
+    of their own size, u to 1e-3 of the side's sound speed sqrt(gamma p / rho); and
+    unless each side has such a particle.  (A median per side let a wrong x0 pass, one
+    tolerance for all three let p = 1000 hide rho 1.9 for 1, and a margin of 2 kappa
+    h_max, the coarsest side's, left no particle to check on a short coarse tube.)"""
     from jaxsph.kernels import get as get_kernel
+    from jaxsph.smoothing import particle_h
     xf = np.asarray(st0.x)[fluid, 0]
     rho = np.asarray(st0.rho)[fluid]
     have = np.stack([rho, np.asarray(st0.v)[fluid, 0],
                      (gamma - 1.0) * rho * np.asarray(st0.u)[fluid]], -1)
-    margin = 2.0 * get_kernel(cfg.kernel).kappa * cfg.h_max
-    for side, given, part in (("left", sides[0], xf < x0 - margin),
-                              ("right", sides[1], xf > x0 + margin)):
+    h = np.broadcast_to(np.asarray(particle_h(st0.m, st0.rho, prm, cfg)), st0.rho.shape)
+    margin = 2.0 * get_kernel(cfg.kernel).kappa * h[fluid]
+    for side, given, dist in (("left", sides[0], x0 - xf), ("right", sides[1], xf - x0)):
+        part = dist > margin
+        if not np.any(part):
+            raise CalibrationError(
+                f"the {side} state cannot be checked against the scene: no fluid particle "
+                f"{side} of x0 = {x0:g} lies beyond 2 kappa h of it (2 kappa h = "
+                f"{float(np.min(margin[dist > 0])):.4g} there, the farthest particle at "
+                f"{float(np.max(dist)):.4g}); a longer tube or a finer dx on that side "
+                f"gives it some", file=file, key=f"{key}.{side}")
         g = np.asarray(given, float)
         c = np.sqrt(gamma * abs(g[2]) / max(abs(g[0]), 1e-300))
         tol = 1e-3 * np.array([abs(g[0]), c, abs(g[2])])
@@ -676,9 +687,9 @@ def _check_riemann_states(sides, x0, gamma, st0, fluid, cfg, file, key):
             raise CalibrationError(
                 f"the {side} state [rho, u, p] = {list(given)} is not the scene's: "
                 f"{int(np.sum(off))} of its {int(np.sum(part))} fluid particles {side} of "
-                f"x0 = {x0:g} (beyond 2 kappa h_max = {margin:.4g}) differ, the first "
-                f"at x = {xf[part][i]:.6g} with {at}: the exact solution would be another "
-                f"problem's", file=file, key=f"{key}.{side}")
+                f"x0 = {x0:g} (beyond 2 kappa h) differ, the first at x = {xf[part][i]:.6g} "
+                f"with {at}: the exact solution would be another problem's", file=file,
+                key=f"{key}.{side}")
 
 
 def _perturbation(spec, coords, fluid, cfg, st0, file, key):

@@ -22,6 +22,12 @@ TWIN = os.path.join(ROOT, "cases", "calibrate_sod_twin.toml")
 TINY_SOD = ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625", "block.3.dx=0.05"]
 
 
+def _set_args(sets):
+    """``--set K=V`` for each of ``sets``, as jaxsph calibrate takes them."""
+    return [a for kv in sets for a in ("--set", kv)]
+
+
+
 def _fit(pb):
     return calibrate.calibrate(pb.loss_fn, pb.theta0, transforms=pb.transforms,
                                opt=calibrate.optimizer(pb.optimizer, pb.learning_rate),
@@ -733,14 +739,24 @@ def test_a_riemann_x0_outside_the_fluid_is_refused(tmp_path, capsys):
      "reference.riemann.gamma: gamma = 1.67, but the scene's gas has gamma = 1.4"),
     ("left = [1.0, 0.0, 1.0]", "left = [2.0, 0.0, 3.0]", [],
      "reference.riemann.left: the left state [rho, u, p] = [2.0, 0.0, 3.0] is not the "
-     "scene's: 704 of its 704 fluid particles left of x0 = 0 (beyond 2 kappa h_max = "
-     "0.06) differ, the first at x = -0.499688 with [1.0, 0.0, 1.0]"),
+     "scene's: 792 of its 792 fluid particles left of x0 = 0 (beyond 2 kappa h) differ, "
+     "the first at x = -0.499688 with [1.0, 0.0, 1.0]"),
+    # a short coarse tube: 2 kappa h_max (the coarse walls' 0.6) left nothing to check,
+    # and a wrong left state ran; each particle's own 2 kappa h leaves 72 of 80
+    ("left = [1.0, 0.0, 1.0]", "left = [2.0, 0.0, 3.0]", _set_args(TINY_SOD),
+     "reference.riemann.left: the left state [rho, u, p] = [2.0, 0.0, 3.0] is not the "
+     "scene's: 72 of its 72 fluid particles left of x0 = 0 (beyond 2 kappa h) differ"),
+    # a side too coarse to hold a particle beyond 2 kappa h: refused, not passed unchecked
+    ("", "", _set_args(TINY_SOD[:1] + ["block.1.dx=0.125"] + TINY_SOD[2:]),
+     "reference.riemann.right: the right state cannot be checked against the scene: no "
+     "fluid particle right of x0 = 0 lies beyond 2 kappa h of it (2 kappa h = 1 there, "
+     "the farthest particle at 0.4375)"),
     ("right = [0.125, 0.0, 0.1]", "right = [0.125, 0.5, 0.1]", [],
      "reference.riemann.right: the right state [rho, u, p] = [0.125, 0.5, 0.1] is not"),
     # the diaphragm misplaced: a median per side still saw the left state left of 0.3
     ("x0 = 0.0 }", "x0 = 0.3 }", [],
      "reference.riemann.left: the left state [rho, u, p] = [1.0, 0.0, 1.0] is not the "
-     "scene's: 48 of its 848 fluid particles left of x0 = 0.3"),
+     "scene's: 52 of its 852 fluid particles left of x0 = 0.3"),
     # gamma fitted: the scene's is the start, the reference must say the truth's
     ("beta = { initial = 2.0, lower = 0.05, upper = 6.0 }\n\n[reference]\nriemann = { "
      "left = [1.0, 0.0, 1.0], right = [0.125, 0.0, 0.1], gamma = 1.4, x0 = 0.0 }",
@@ -750,7 +766,8 @@ def test_a_riemann_x0_outside_the_fluid_is_refused(tmp_path, capsys):
     # the scene's gas changed, the file's gamma left as it was
     ("", "", ["--set", "eos.gamma=1.6667"],
      "reference.riemann.gamma: gamma = 1.4, but the scene's gas has gamma = 1.6667"),
-], ids=["gamma", "left", "right", "x0", "gamma-fitted", "scene-gamma"])
+], ids=["gamma", "left", "left-coarse", "unchecked", "right", "x0", "gamma-fitted",
+        "scene-gamma"])
 def test_a_riemann_reference_of_another_problem_is_refused(tmp_path, capsys, old, new,
                                                            sets, message):
     """The exact solution's states and gamma were never compared with the scene's: a
