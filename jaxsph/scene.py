@@ -1030,6 +1030,11 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
             if sd not in names:
                 raise t.err("sides", f"unknown side {sd!r}{_suggest(sd, names)}")
         pts = []
+        counts = [np.prod([(bhi[b_] - blo[b_]) / dx + 1 for b_ in range(dim) if b_ != a])
+                  for a, _ in (SIDE_AXES[dim][sd] for sd in sides)]
+        if float(np.sum(counts)) > MAX_PARTICLES:
+            raise t.err("dx", f"the surface of {blo}..{bhi} at dx = {dx} would hold "
+                        f"{float(np.sum(counts)):.3g} particles, more than {MAX_PARTICLES:.0e}")
         for sd in sides:
             a, hi_side = SIDE_AXES[dim][sd]
             axes = []
@@ -1062,7 +1067,13 @@ def _block(b, i, dim, lo, hi, periodic, eos_name, file):
                 raise t.err("sides", f"unknown side {s!r}{_suggest(s, names)}")
         olo = [a - layers * dx for a in blo]
         ohi = [a + layers * dx for a in bhi]
-        x = _lattice(olo, ohi, dx)
+        try:  # the frame is cut from the lattice of the box it surrounds, layers included
+            x = _lattice(olo, ohi, dx)
+        except ValueError as e:
+            thick = layers * dx > max(b - a for a, b in zip(blo, bhi))  # layers the cause
+            raise t.err("layers" if thick else "dx",
+                        f"the frame around {blo}..{bhi} ({layers} layers at dx = {dx}) is "
+                        f"cut from a lattice of {e}") from None
         if x is None:
             raise t.err("dx", f"the frame around {blo}..{bhi} is not a whole number of dx = {dx}")
         axis_of = {1: {"left": (0, 0), "right": (0, 1)},

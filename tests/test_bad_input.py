@@ -456,9 +456,24 @@ TANK = os.path.join(ROOT, "cases", "hydrostatic_tank_2d.toml")
     # no particle under the surface: rho0 everywhere, no hydrostatic balance
     (TANK, ["block.0.hydrostatic.surface=-1.0"],
      "block[0].hydrostatic.surface: -1 is below the block's lowest particle"),
+    # wall blocks past the particle bound gave a traceback (frame) or numpy's memory
+    # error (surface); a box block said it in one line
+    (TANK, ["block.tank.dx=1e-6", "block.water.dx=1e-3"],
+     "block[1].dx: the frame around [0.0, 0.0]..[0.1, 0.13] (3 layers at dx = 1e-06) is "
+     "cut from a lattice of 1.3e+10 particles, more than 1e+08"),
+    (TANK, ["block.tank.layers=1000000"],
+     "block[1].layers: the frame around [0.0, 0.0]..[0.1, 0.13] (1000000 layers at "
+     "dx = 0.005) is cut from a lattice of 4e+12 particles, more than 1e+08"),
+    (TANK, ['block.tank.shape="surface"', "block.tank.dx=1e-12", "--unset",
+            "block.tank.layers"],
+     "block[1].dx: the surface of [0.0, 0.0]..[0.1, 0.13] at dx = 1e-12 would hold "
+     "3.6e+11 particles, more than 1e+08"),
 ])
 def test_constants_and_walls_that_ran_as_nonsense(capsys, case, sets, message):
-    rc = main(["info", case, *sum([["--set", s] for s in sets], [])])
+    args = []
+    for s in sets:  # "--unset" passes the next item as it is
+        args += [s] if s == "--unset" or (args and args[-1] == "--unset") else ["--set", s]
+    rc = main(["info", case, *args])
     assert message in _one_error_line(capsys, rc)
 
 
