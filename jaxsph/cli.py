@@ -20,6 +20,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import re
 import shlex
 import signal
 import sys
@@ -308,7 +309,35 @@ def _ignore_sigint():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def out_of_memory(e: BaseException) -> "str | None":
+    """The one-line message for an allocation that failed (XLA's RESOURCE_EXHAUSTED, or
+    numpy's MemoryError), or None for any other error."""
+    text = str(e)
+    if not (isinstance(e, MemoryError) or (type(e).__name__ == "JaxRuntimeError"
+                                           and "RESOURCE_EXHAUSTED" in text)):
+        return None
+    size = re.search(r"allocating (\d+) bytes", text) or re.search(
+        r"allocate (\d+(?:\.\d+)?) ?(GiB|MiB|KiB|B)", text)
+    asked = ""
+    if size and size.lastindex == 1:
+        asked = f" ({int(size.group(1)) / 2**30:.3g} GiB in one allocation)"
+    elif size:
+        asked = f" ({size.group(1)} {size.group(2)} in one allocation)"
+    return (f"out of memory{asked}: the scene is too large for this machine's memory; "
+            f"a coarser dx (fewer particles) or a machine with more memory")
+
+
 def main(argv=None, *, exit_at_once: bool = False) -> int:
+    try:
+        return _main(argv, exit_at_once)
+    except (MemoryError, RuntimeError) as e:  # JaxRuntimeError is a RuntimeError
+        why = out_of_memory(e)
+        if why is None:
+            raise
+        return _err(why)
+
+
+def _main(argv, exit_at_once: bool) -> int:
     given = sys.argv[1:] if argv is None else list(argv)
     try:
         parser = _parser()

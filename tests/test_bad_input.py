@@ -764,3 +764,29 @@ def test_a_simulation_checks_its_dt_before_compiling():
     with pytest.raises(ValueError, match="differs from t_frame / steps_per_frame"):
         Simulation(sc.cfg, sc.state, params, t_frame=sc.t_frame, n_frames=sc.n_frames,
                    steps_per_frame=sc.steps_per_frame, log=lambda m: None)
+
+
+@pytest.mark.parametrize("error,asked", [
+    ("xla", " (35.3 GiB in one allocation)"), ("numpy", " (3.2 GiB in one allocation)"),
+])
+def test_out_of_memory_is_one_line(capsys, monkeypatch, error, asked):
+    """A scene too large for the memory (a user's fine 3D dam break: 37.8 GB asked for by
+    the neighbour list in the scene's load) ended in JAX's traceback, exit 1, even from
+    ``jaxsph info``.  The errors are raised here as XLA and numpy raise them."""
+    import jax
+    import jaxsph.scene
+    exc = (jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating "
+                                      "37849551696 bytes.") if error == "xla" else
+           MemoryError("Unable to allocate 3.2 GiB for an array with shape (1000, 1000)"))
+
+    def load(*a, **k):
+        raise exc
+    monkeypatch.setattr(jaxsph.scene, "load", load)
+    rc = main(["info", TG])
+    assert _one_error_line(capsys, rc) == (
+        f"jaxsph: error: out of memory{asked}: the scene is too large for this machine's "
+        f"memory; a coarser dx (fewer particles) or a machine with more memory")
+    monkeypatch.setattr(jaxsph.scene, "load",
+                        lambda *a, **k: (_ for _ in ()).throw(RuntimeError("other")))
+    with pytest.raises(RuntimeError, match="other"):  # any other error is not hidden
+        main(["info", TG])
