@@ -586,6 +586,27 @@ def _resume_dict(ck):
             "initial_occupancy": int(attrs.get("initial_occupancy", -1))}
 
 
+class _StatusLine:
+    """A progress line redrawn in place on a terminal ("\\r", padded over a longer last
+    line) that any other message first ends, so no message is glued onto it."""
+
+    def __init__(self, stream):
+        self.stream, self.width, self.open = stream, 0, False
+
+    def show(self, line: str, final: bool = False):
+        pad = " " * max(0, self.width - len(line))
+        self.stream.write("\r" + line + pad + ("\n" if final else ""))
+        self.stream.flush()
+        self.width, self.open = len(line), not final
+
+    def end(self):
+        """End an open progress line (before a message of its own)."""
+        if self.open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.open, self.width = False, 0
+
+
 def _run(sc, args, t0, exit_at_once=False) -> int:
     import numpy as np
 
@@ -594,7 +615,12 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
     from .simulate import Simulation, SimulationError
 
     quiet = args.quiet
-    log = (lambda m: None) if quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+    status = _StatusLine(sys.stderr)
+
+    def log(m):
+        if not quiet:
+            status.end()
+            print(m, file=sys.stderr, flush=True)
     resume = None
     if args.resume:
         out = args.resume
@@ -662,8 +688,10 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         last[0] = now
         line = (f"step {step:>8d}  t {t:.5g}/{sc.t_end:.5g}  {rate:,.0f} steps/s  "
                 f"{rate * sc.n_particles:,.3g} particle-steps/s  ETA {format_duration(eta)}")
-        print(("\r" + line) if tty else line, end="" if tty and not final else "\n",
-              file=sys.stderr, flush=True)
+        if tty:
+            status.show(line, final)
+        else:
+            print(line, file=sys.stderr, flush=True)
 
     def interrupted(signum):
         writer.close()
@@ -674,6 +702,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
         again = "".join([f" --t-end {args.t_end!r}" if args.t_end is not None else "",
                          *(f" --unset {shlex.quote(x)}" for x in args.unset),
                          *(f" --set {shlex.quote(x)}" for x in args.set)])
+        status.open = False  # the message's own newline ends it (after the terminal's ^C)
         print(f"\njaxsph: stopped by {name}{where}; {_frames(writer.n_frames)} kept in {out} "
               f"(continue with: jaxsph run {shlex.quote(args.scene)} --resume "
               f"{shlex.quote(out)}{again})", file=sys.stderr, flush=True)
@@ -700,6 +729,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             sim.run(writer=write, progress=progress, write_initial=resume is None)
         except SimulationError as e:
             writer.close()
+            status.end()
             return _err(f"{sc.path}: {e}")
         except _Stopped as e:
             return interrupted(e.signum)

@@ -219,3 +219,22 @@ def test_a_file_from_before_cfl_was_folded_into_dt_still_resumes():
     assert config_mismatch(_toml.dumps(old), now) is None
     old["time"]["dt"] = 2 * sc.dt  # another cfl gave another dt: that is still refused
     assert config_mismatch(_toml.dumps(old), now).startswith("time.dt: ")
+
+
+def test_the_progress_line_is_redrawn_whole_and_ended_before_a_message():
+    """On a terminal the progress line is redrawn in place: a shorter line is padded
+    over the longer one's end (it left 'ETA 0:000' on the screen), and a message first
+    ends the line (a run's overflow note and its final error were glued onto it)."""
+    import io
+    from jaxsph.cli import _StatusLine
+    buf = io.StringIO()
+    st = _StatusLine(buf)
+    st.show("step 1  ETA 0:100")
+    st.show("step 2  ETA 0:9")
+    st.end()
+    st.end()  # nothing open: nothing written
+    st.show("step 3")
+    st.show("step 4", final=True)
+    st.end()
+    assert buf.getvalue() == ("\rstep 1  ETA 0:100" "\rstep 2  ETA 0:9  " "\n"
+                              "\rstep 3" "\rstep 4\n")
