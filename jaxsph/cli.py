@@ -520,9 +520,13 @@ def _with_file_dt(sc, config: str):
                                    sc.params, dt=jnp.asarray(dt, jnp.asarray(old).dtype)))
 
 
+class _AlreadyDone(Exception):
+    """A resume whose t_end the file already reaches (the message says so; exit 0)."""
+
+
 def _resume_plan(sc, path):
     """(checkpoint, frames left, the scene with the file's dt) for ``--resume path``, or
-    raise ValueError('why')."""
+    raise ValueError('why'), or _AlreadyDone('what the file holds')."""
     import numpy as np
 
     from .output import read_checkpoint
@@ -543,10 +547,17 @@ def _resume_plan(sc, path):
     frame = _file_frame(tomllib.loads(config))
     if frame and abs(sc.t_frame - frame) > 1e-9 * frame:
         k = sc.t_end / frame  # the frames must stay the file's: dt and steps with them
+        done = len(steps) - 1
+        if k <= done * (1 + 1e-9):  # before the file's end: nothing to run, whole or not
+            raise _AlreadyDone(f"jaxsph: {path} already holds {_frames(done)} after the "
+                               f"initial one, to t = {done * frame:.6g} (t_end here "
+                               f"{sc.t_end:.6g}); nothing to do: give a later --t-end "
+                               f"to extend it")
         if abs(k - round(k)) > 1e-9 * max(1.0, k):
+            near = [q * frame for q in (math.floor(k), math.ceil(k)) if q > done]
             raise ValueError(f"t_end = {sc.t_end:.6g} is not a whole number of the file's "
                              f"frames ({frame:.6g} each): give --t-end "
-                             f"{math.floor(k) * frame:.6g} or {math.ceil(k) * frame:.6g}")
+                             + " or ".join(f"{t:.6g}" for t in near))
     diff = config_mismatch(config, sc.toml())
     if diff:
         raise ValueError(f"the file was written for another scene: {diff}")
@@ -630,6 +641,9 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             ck, n_left, sc = _resume_plan(sc, out)
         except ValueError as e:
             return _err(f"{out}: cannot resume: {e}")
+        except _AlreadyDone as e:
+            log(str(e))
+            return 0
         if n_left <= 0:
             done = ck["frames"] - 1
             log(f"jaxsph: {out} already holds {_frames(done)} after the initial one, to t = "

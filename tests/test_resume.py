@@ -358,6 +358,16 @@ def test_resume_keeps_whole_frames_and_the_first_commands_output_every(tmp_path,
     assert main(["run", TG, "--set", "block.0.dx=0.1", "--resume", a, "--t-end", "0.02"]) == 0
     assert ("already holds 2 frames after the initial one, to t = 0.02 (t_end here 0.02); "
             "nothing to do") in capsys.readouterr().err
+    # a t_end before the file's end, between its frames: nothing to do (it was told to
+    # give --t-end 0, which is refused, or 0.01, which the file holds)
+    rc = main(["run", TG, "--set", "block.0.dx=0.1", "--set", "time.output_every=0.01",
+               "--resume", a, "--t-end", "0.005"])
+    assert rc == 0 and ("already holds 2 frames after the initial one, to t = 0.02 (t_end "
+                        "here 0.005); nothing to do") in capsys.readouterr().err
+    rc = main(["run", TG, *small, "--set", "time.output_every=0.01", "--resume", a,
+               "--t-end", "0.025"])  # only the later frame is offered
+    assert rc == 2 and ("t_end = 0.025 is not a whole number of the file's frames (0.01 "
+                        "each): give --t-end 0.03\n") in capsys.readouterr().err
     b = str(tmp_path / "b.h5")
     once = [*small, "--set", "time.output_every=1"]  # above t_end: one frame of 0.01
     assert main(["run", TG, *once, "--t-end", "0.01", "--out", b]) == 0
