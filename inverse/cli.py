@@ -208,6 +208,13 @@ def _sweep(args) -> int:
     m = len(next(iter(values.values())))
     header = (lambda spf: f"jaxsph: sweep {sc.name}: {count(m, 'member')} x "  # noqa: E731
               f"{sc.n_particles} particles, {sc.n_frames} frames x {spf} steps -> {out}")
+    if "h_factor" in values:  # the file's config alone derives another cut-off
+        a = float(values["h_factor"][0])
+        fh = sweep.member_h_max_factor(sc, 1.0)
+        log(f"jaxsph: the members share the scene's cut-off h_max = {sc.cfg.h_max:.6g}; a "
+            f"member's jaxsph run of the file's config keeps it with sph.h_max_factor = "
+            f"{fh:g} / its h_factor (member 0: --set sph.h_factor={a!r} --set "
+            f"sph.h_max_factor={sweep.member_h_max_factor(sc, a)!r})")
     # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
     # are written (a second signal abandons it at once)
     with stop_requests() as stops:

@@ -31,6 +31,7 @@ member's operations being split over them.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 import math
@@ -287,18 +288,29 @@ def clear_caches():
 
 @functools.lru_cache(maxsize=16)
 def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: tuple,
-              per_member: bool = False, ref: tuple = ()):
+              per_member: bool = False, ref: tuple = (), fields: bool = True):
     """(first, frame, sharding) of a sweep, jitted; memoised like jaxsph's own program
     builders, so a second sweep of the same case and member layout compiles nothing.
 
-    first(params, state, nbrs) -> (carry, nbrs) per member (``per_member``: the second
+    first(params, state, nbrs) -> (carry, nbrs, output fields) per member (``per_member``: the second
     argument is the scene's :class:`jaxsph.initial.Recipe`, and each member starts from
     the state its own constants give); frame(carry, nbrs, params,
     step0) -> (carry, nbrs, flags, first flagged step (-1: none), wall crossings,
-    summaries, dt over each member's time-step limit), the summaries
+    summaries, dt over each member's time-step limit, output fields), the summaries
     ``SUMMARIES[observable]`` with ``ref`` (:func:`summary_reference`); sharding: the
-    members' NamedSharding over ``devices`` (None on one device)."""
-    init, _, _ = simulate.make_step(cfg)
+    members' NamedSharding over ``devices`` (None on one device).
+
+    The output fields (``fields``; else None) are (density, pressure) of the carry's
+    state, as ``jaxsph run`` writes them (:meth:`jaxsph.simulate.Simulation.aux`: a
+    summation density re-summed at the frame's positions, the pressure of that density),
+    not the carry's own, which are the last right-hand side's: a step behind the
+    positions, and for the first carry those of the scene's given density (which sets
+    a variable h).  Where they are taken the summaries read that density too."""
+    init, _, rhs = simulate.make_step(cfg)
+
+    def output(st, p, idx):  # one member's
+        aux = rhs(st, p, idx)[1]
+        return aux.rho, aux.p
     # members=True: one neighbour rebuild decision for all members per block (under a
     # plain vmap jax-md's cond turns into a select that rebuilds every block)
     chunk = simulate.make_chunk(cfg, search, n_blocks, members=True)
@@ -308,17 +320,22 @@ def _programs(cfg, search, n_blocks: int, observable: str, batch: int, devices: 
         if per_member:  # st is the scene's jaxsph.initial.Recipe
             st = initial.initial_state(st, p, cfg)
         nb1 = search.update(st.x, nb)
-        return init(st, p, nb1.idx), nb1
+        carry = init(st, p, nb1.idx)
+        return carry, nb1, output(carry.state, p, nb1.idx) if fields else None
 
     def frame(carry, nb, p, step0):
         carry, nb, f, bad = chunk(carry, nb, p, step0)
+        st, out = carry.state, None
+        if fields:
+            out = jax.vmap(output)(st, p, nb.idx)
+            st = dataclasses.replace(st, rho=out[0])
         wall = jax.vmap(lambda s: _wall_crossing(s, cfg))(carry.state)
         # dt over each member's own time-step limit, here rather than on the host: the
         # fields' copies to the host took 3 to 5 ms of a 30 ms frame (32 members, N = 100)
         ratio = p.dt / timestep.member_limits(carry.state, p, carry.rates, carry.aux, cfg,
                                               jnp)
-        return (carry, nb, f, bad, wall, jax.vmap(lambda s, q: summ(s, q, ref))(carry.state, p),
-                ratio)
+        return (carry, nb, f, bad, wall, jax.vmap(lambda s, q: summ(s, q, ref))(st, p),
+                ratio, out)
 
     # the initial state and list are arguments, not constants: as constants XLA folded
     # the members' first right-hand side at compile time (3.6 s for 32 Sod members)
@@ -470,13 +487,14 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     # with the blocks' pressures, a variable h's h_factor) start from their own
     per_member = sc.recipe is not None and bool(set(values) & initial.reads(sc.recipe, cfg))
     ref = summary_reference(observable, cfg, st0)
+    fields = keep_frames or observable == "max_density"  # a frame's output fields taken
     vfirst, _, sh = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
-                              tuple(devices), per_member, ref)
+                              tuple(devices), per_member, ref, fields)
     put = (lambda tree: tree) if sh is None else (lambda tree: jax.device_put(tree, sh))
     t0 = time.perf_counter()
     with neighbours.quiet():
         prm_b = put(prm_b)
-        carry, nbb = vfirst(prm_b, sc.current_recipe if per_member else st0, nbrs)
+        carry, nbb, out = vfirst(prm_b, sc.current_recipe if per_member else st0, nbrs)
     dt = float(prm0.dt)
     dt_ratio = _dt_ratios(carry, prm_b, dt, m, cfg)
     plan = start_dt(sc, values, dt_ratio, fit_dt)  # raises for a given dt above a limit
@@ -497,7 +515,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     t_first = time.perf_counter() - t0
     t0 = time.perf_counter()
     _, frame, _ = _programs(cfg, search, spf // cfg.rebuild_every, observable, batch,
-                            tuple(devices), per_member, ref)
+                            tuple(devices), per_member, ref, fields)
     with neighbours.quiet():
         # ahead of time, so compile and run times are separate (sharded too)
         vframe = frame.lower(carry, nbb, prm_b, 0).compile()
@@ -517,16 +535,16 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         srch = neighbours.make(cfg_new, warn=False, capacity_multiplier=mult_new)
         nb = put(_relist(srch, carry.state.x, cap_new, ceiling))
         _, fr, _ = _programs(cfg_new, srch, spf // cfg_new.rebuild_every, observable,
-                             batch, tuple(devices), per_member, ref)
+                             batch, tuple(devices), per_member, ref, fields)
         with neighbours.quiet():
             return srch, nb, fr.lower(carry, nb, prm_b, 0).compile()
-    def take(c):  # a frame's fields, as jaxsph run writes them
+    def take(c, rho_p):  # a frame's fields, as jaxsph run writes them
         out = {"position": np.asarray(c.state.x), "velocity": np.asarray(c.state.v),
-               "density": np.asarray(c.state.rho), "pressure": np.asarray(c.aux.p)}
+               "density": np.asarray(rho_p[0]), "pressure": np.asarray(rho_p[1])}
         if c.state.u is not None:
             out["energy"] = np.asarray(c.state.u)
         return out
-    frames = [take(carry)] if keep_frames else []
+    frames = [take(carry, out)] if keep_frames else []
     flags = np.zeros(mp, np.uint8)
     first_bad = np.full(mp, -1, np.int64)  # each member's first flagged step
     wall = np.zeros(mp, bool)
@@ -535,7 +553,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
     k = 0
     while k < sc.n_frames:
         with neighbours.quiet():
-            c1, nb1, f, fb, w, s, ratio = vframe(carry, nbb, prm_b, k * spf)
+            c1, nb1, f, fb, w, s, ratio, out = vframe(carry, nbb, prm_b, k * spf)
         # the per-member results in one read (each sharded array read alone cost about
         # 0.4 ms); the fields stay on the device unless a frame is kept
         f, fb, w, s, ratio = jax.device_get((f, fb, w, s, ratio))
@@ -592,7 +610,7 @@ def run_sweep(sc, values: dict, *, observable: str = "kinetic_energy",
         wall |= w | ((f & CROSSING) != 0)
         summary = s
         if keep_frames:
-            frames.append(take(carry))
+            frames.append(take(carry, out))
         k += 1
         el = time.perf_counter() - t1
         say(f"sweep: frame {k}/{sc.n_frames} (t {k * sc.t_frame:.5g}), "
@@ -675,6 +693,16 @@ def dt_advice(r: SweepResult, sc) -> str | None:
     return (f"{int(np.sum(over))} member(s) ran above their own time-step limit (up to "
             f"{worst:.3g}x): their frames are not to be trusted; {fix} (dt / {worst:.3g}) "
             f"would keep every member within it")
+
+
+def member_h_max_factor(sc, h_factor: float) -> float:
+    """The ``sph.h_max_factor`` that gives a scene run at ``h_factor`` the sweep's cut-off:
+    the members of an h_factor sweep share the scene's h_max (kappa h_max + skin is the
+    neighbour lists' static reach; variable h is capped there), while a scene derives
+    h_max = h_max_factor x h_factor x its largest initial spacing."""
+    from jaxsph.scene import default_h_max_factor
+    given = sc.raw.get("sph", {}).get("h_max_factor", default_h_max_factor(sc.cfg.smoothing))
+    return float(given) * float(sc.params.h_factor) / float(h_factor)
 
 
 def scene_as_run(sc, r: SweepResult):

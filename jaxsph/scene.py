@@ -489,7 +489,7 @@ def _build(raw: dict, file: str) -> Scene:
     nformat = sph.get("neighbour_format", str, "dense", choices=("sparse", "dense"))
     layout = sph.get("layout", str, "soa", choices=("soa", "aos"))
     tile_slots = sph.get("tile_slots", int, None, nonneg=True)  # None: jaxsph.tiles picks
-    h_max_factor = sph.get("h_max_factor", float, 1.0 if smoothing == "constant" else 1.5,
+    h_max_factor = sph.get("h_max_factor", float, default_h_max_factor(smoothing),
                            positive=True)
     newton_given = "newton_iterations" in sph.data
     newton = sph.get("newton_iterations", int, 2, nonneg=True)
@@ -915,6 +915,12 @@ def _sound_speed(spec, gravity, blocks, file):
 #: the most particles one block may hold (and cells the neighbour search may have):
 #: beyond it a typo in dx or h (1e-6 for 1e-2) would exhaust the memory, not run
 MAX_PARTICLES = 10**8
+
+
+def default_h_max_factor(smoothing: str) -> float:
+    """``sph.h_max_factor`` when not given: 1 for constant h, 1.5 (room for h to grow)
+    for variable h."""
+    return 1.0 if smoothing == "constant" else 1.5
 MAX_CELLS = 10**8
 
 

@@ -122,9 +122,12 @@ def test_sweep_members_start_from_the_state_their_constants_give():
                          t_frame=sc.t_frame, n_frames=sc.n_frames,
                          steps_per_frame=round(sc.t_frame / r.dt), log=lambda m: None)
         s = sim.run()
-        np.testing.assert_allclose(r.frames["density"][i, -1], np.asarray(s.rho), rtol=1e-10)
+        # the fields jaxsph run writes (the Adami walls' density extrapolated)
+        aux = sim.aux(s)
+        np.testing.assert_allclose(r.frames["density"][i, -1], np.asarray(aux.rho), rtol=1e-10)
+        np.testing.assert_allclose(r.frames["pressure"][i, -1], np.asarray(aux.p), rtol=1e-10,
+                                   atol=1e-8)
         np.testing.assert_allclose(r.frames["velocity"][i, -1], np.asarray(s.v), atol=1e-10)
-        assert r.frames["pressure"].shape == r.frames["density"].shape
 
 
 def test_a_fitted_gamma_starts_from_the_blocks_pressures(tmp_path):

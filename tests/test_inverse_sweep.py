@@ -47,6 +47,37 @@ def test_vmapped_members_match_sequential_runs():
 
 
 
+def test_a_members_frames_are_the_fields_its_run_writes():
+    """Density and pressure of every frame, the first too, are those a Simulation of
+    the member writes (the Sod tube's summation density re-summed at the frame's
+    positions, its pressure from that density), and max_density reads that density.
+    Before, the sweep wrote the carry's density and pressure, a step behind the
+    positions, and at the first frame the scene's given density: 0.311 for 0.194 at
+    x = 0.025 on this tube (a user's comparison of the two files)."""
+    sc = load(os.path.join(ROOT, "cases", "sod_shock_tube_1d.toml"),
+              ["block.0.dx=0.00625", "block.1.dx=0.05", "block.2.dx=0.00625",
+               "block.3.dx=0.05", 'scene.dtype="float64"', "time.output_every=0.025"],
+              t_end=0.05)
+    assert sc.cfg.density == "summation" and sc.n_frames == 2
+    alphas = np.array([0.5, 1.0])
+    r = sweep.run_sweep(sc, {"alpha": alphas}, fit_dt=False, observable="max_density")
+    assert r.flags.tolist() == [0, 0]
+    fluid = np.asarray(sc.state.kind) == 0
+    for i, a in enumerate(alphas):
+        p = dataclasses.replace(sc.params, alpha=np.float64(a))
+        got = []
+        Simulation(sc.cfg, sc.state, p, t_frame=sc.t_frame, n_frames=sc.n_frames,
+                   steps_per_frame=sc.steps_per_frame, log=lambda m: None).run(
+            writer=lambda s, aux, t, step: got.append((np.asarray(s.x), np.asarray(aux.rho),
+                                                       np.asarray(aux.p))))
+        assert len(got) == 3
+        for k, (x, rho, pr) in enumerate(got):
+            np.testing.assert_allclose(r.frames["position"][i, k], x, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(r.frames["density"][i, k], rho, rtol=1e-10)
+            np.testing.assert_allclose(r.frames["pressure"][i, k], pr, rtol=1e-10, atol=1e-12)
+        assert r.summary[i] == pytest.approx(np.max(got[-1][1][fluid]), rel=1e-12)
+
+
 def test_members_sharing_neighbour_lists_match_their_own_runs():
     """A cell-list case (Taylor-Green, N = 400, float64): the members' chunk rebuilds
     their lists as one shared build (the members stay within skin/8 of each other), and
@@ -680,3 +711,23 @@ def test_a_wall_r0_past_the_first_fluid_row_is_refused_as_the_scene_file_refuses
     with pytest.raises(sweep.SweepError, match=r"wall_r0 = 0.03 reaches past the first "
                                                r"fluid row"):
         sweep.run_sweep(sc, {"wall_r0": np.array([0.02, 0.03])}, keep_frames=False)
+
+
+@pytest.mark.parametrize("case", ["sod_shock_tube_1d", "taylor_green_2d"])
+def test_a_swept_h_factors_member_runs_at_the_sweeps_cut_off(case):
+    """The members of an h_factor sweep share the scene's h_max; the scene file at a
+    member's h_factor derives another (0.12 for the Sod tube's 1.6 against the sweep's
+    0.15, and its run ended 1.3e-4 away from the member: variable h is capped at
+    h_max).  member_h_max_factor gives the sph.h_max_factor that keeps the sweep's."""
+    path = os.path.join(ROOT, "cases", case + ".toml")
+    sc = load(path)
+    # constant h: a member above the scene's h_factor would pass h_max (refused)
+    above = 1.1 if sc.cfg.smoothing == "variable" else 0.9
+    for a in (0.8 * float(sc.params.h_factor), above * float(sc.params.h_factor)):
+        own = load(path, [f"sph.h_factor={a!r}",
+                          f"sph.h_max_factor={sweep.member_h_max_factor(sc, a)!r}"])
+        # to the scene's dtype (Taylor-Green float32: its h_factor is rounded to float32)
+        tol = 1e-12 if sc.cfg.dtype == "float64" else 1e-6
+        assert own.cfg.h_max == pytest.approx(sc.cfg.h_max, rel=tol)
+    a = 0.8 * float(sc.params.h_factor)  # the file alone: a cut-off of its own
+    assert load(path, [f"sph.h_factor={a!r}"]).cfg.h_max == pytest.approx(0.8 * sc.cfg.h_max)
