@@ -84,6 +84,9 @@ def parse_param(text: str):
         return name, np.array(nums)
     if len(parts) != 3:
         raise SweepError(f"{form}; {spec!r} has {len(parts)} fields, not 3")
+    bad = [v for v in nums if not math.isfinite(v)]
+    if bad:  # linspace from inf is NaN, with numpy's warnings
+        raise SweepError(f"{form}; {name} must be finite, got {bad[0]:g}")
     try:
         n = int(parts[2])
     except ValueError:

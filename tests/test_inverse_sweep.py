@@ -156,6 +156,9 @@ def test_grid_parse_and_errors():
     for text, why in (("mu=0.01:0.02", "has 2 fields, not 3"),
                       ("mu=0.01:0.02:x", "N = 'x' is not a whole number"),
                       ("mu=0.01:0.02:0", "N must be >= 1, got 0"),
+                      # linspace from inf: numpy's warnings, then 'got nan'
+                      ("mu=inf:1:3", "mu must be finite, got inf"),
+                      ("mu=1:-inf:3", "mu must be finite, got -inf"),
                       ("mu=0.01,abc", "has a value that is not a number"),
                       ("gravity=0,1", "gravity: a vector; a sweep varies scalar constants"),
                       ("dt=1e-4,2e-4", "dt: the members share the scene's dt")):
