@@ -80,6 +80,10 @@ def _calibrate(args) -> int:
     from jaxsph.cli import output_problem, stop_requests
     from . import calibrate, problem
     log = _log(args.quiet)
+    if args.iterations is not None and args.iterations < 0:  # not the file's key to blame
+        return _err(f"--iterations must be >= 0, got {args.iterations}")
+    if args.t_end is not None and not (math.isfinite(args.t_end) and args.t_end > 0):
+        return _err(f"--t-end must be positive, got {args.t_end:g}")
     ov = {k: v for k, v in (("optimizer.iterations", args.iterations),
                             ("case.t_end", args.t_end)) if v is not None}
     # the history's place is checked before the fit (and the command line's before a twin

@@ -1101,3 +1101,15 @@ def test_a_float32_scenes_perturbation_takes_a_float64_theta():
     got, flags = loss({"A": jnp.asarray(0.05, jnp.float64)})
     want, _ = loss({"A": 0.05})
     assert int(flags) == 0 and got.dtype == jnp.float32 and float(got) == float(want)
+
+
+@pytest.mark.parametrize("option,message", [
+    (["--iterations", "-3"], "jaxsph: error: --iterations must be >= 0, got -3"),
+    (["--t-end", "-1"], "jaxsph: error: --t-end must be positive, got -1"),
+])
+def test_a_bad_command_line_override_is_blamed_on_the_option(capsys, option, message):
+    """--iterations -3 was reported as the file's key 'optimizer.iterations', which the
+    file does not hold wrong."""
+    rc, _, err = jaxsph_main(capsys, "calibrate",
+                             os.path.join(ROOT, "cases", "calibrate_sod_twin.toml"), *option)
+    assert rc == 2 and err.strip() == message, err
