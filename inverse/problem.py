@@ -446,6 +446,10 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             raise CalibrationError(f"give two non-zero numbers [coordinate, value] to "
                                    f"multiply the columns by, got {scale!r}", file=file,
                                    key="reference.scale")
+        if isinstance(cols, list) and len(cols) == 2 and cols[0] == cols[1]:
+            raise CalibrationError(f"the coordinate and the value are one column "
+                                   f"({cols[0]!r}): the fit would match it against itself",
+                                   file=file, key="reference.columns")
         if not isinstance(rtab["csv"], str):
             raise CalibrationError(f"give the CSV file's path as a string, got "
                                    f"{rtab['csv']!r}", file=file, key="reference.csv")

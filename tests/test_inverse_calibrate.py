@@ -897,6 +897,9 @@ INPUT = [  # (calibration body, reference CSV text, message); tracebacks or sile
      "give two non-zero numbers"),
     ('[reference]\ncsv = "r.csv"\ncolumns = ["x"]', CSV_OK, "reference.columns: ",
      "give two column names"),
+    # one column as coordinate and value: a fit of the column against itself, run
+    ('[reference]\ncsv = "r.csv"\ncolumns = ["x", "x"]', CSV_OK, "reference.columns: ",
+     "the coordinate and the value are one column ('x')"),
     ('[reference]\ntwin = { alpha = 0.6 }\n' + PTS + '[output]\nhistory = 5', None,
      "output.history: ", "expected str"),
     ('[reference]\ntwin = { alpha = 0.6 }\n[observable]\ntype = "probe"\npoint = [0.0, 1.0]\n'
@@ -959,7 +962,7 @@ INPUT += [
 
 @pytest.mark.parametrize("body,csv,key,message", INPUT,
                          ids=["csv_empty", "csv_nan", "scale_scalar", "scale_zero",
-                              "columns_one", "history_number", "probe_point_dim",
+                              "columns_one", "columns_same", "history_number", "probe_point_dim",
                               "points_outside", "csv_two_fields", "riemann_no_left",
                               "riemann_pair", "riemann_string", "riemann_negative_p",
                               "riemann_probe", "twin_string", "points_string",
