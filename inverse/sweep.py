@@ -401,7 +401,7 @@ def check_values(values: dict, eos_name: str | None = None, dtype: str | None = 
         why = eos.domain_error(eos_name, name, v) if eos_name else domain_error(name, v)
         if why:
             raise SweepError(f"--param {why}, which no scene file would accept")
-        why = None if dtype is None else beyond_dtype(v, dtype)
+        why = None if dtype is None else beyond_dtype(v, dtype, constant=True)
         if why:
             raise SweepError(f"--param {name}: {why}; set scene.dtype = 'float64'")
 

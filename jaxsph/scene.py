@@ -1435,7 +1435,8 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
     no_go = tuple(bx for b in blocks for bx in b.no_go) + tuple(_ghost_no_go(g, dim)
                                                               for g in ghosts)
     for pname, val in {"h_factor": h_factor, **prm}.items():  # (not `name`: the scene's)
-        why = beyond_dtype(val, f)  # c0 = 1e39 is inf in float32 (and mu = 1e300 in any)
+        # c0 = 1e39 is inf in float32 (and mu = 1e300 in any), 1e-50 is 0
+        why = beyond_dtype(val, f, constant=True)
         if why:
             raise SceneError(f"{pname} = {why}; set scene.dtype = 'float64' or rescale",
                              file=file, key=_PARAM_KEYS.get(pname, pname))

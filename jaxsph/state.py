@@ -197,19 +197,28 @@ def domain_error(name: str, value, domain: Optional[str] = None) -> Optional[str
     return None
 
 
-def beyond_dtype(value, dtype) -> Optional[str]:
+def beyond_dtype(value, dtype, constant: bool = False) -> Optional[str]:
     """'1e+39 is beyond float32 (largest 3.403e+38)' where some entry of ``value`` (a
-    number or array; NaN counts) is not held by the floating ``dtype``, else None.
+    number or array; NaN counts) is not held by the floating ``dtype``, else None; a
+    ``constant`` also may not be a non-zero value below the dtype's smallest normal
+    number ('1e-50 is below float32's smallest normal number 1.175e-38').
 
     A constant or field given in float64 turns to inf when the run casts it (c0 = 1e39
-    in float32), and the run then fails far from the cause; scene files and sweeps
-    refuse such values with this phrase."""
-    big = float(np.finfo(dtype).max)
+    in float32), and the run then fails far from the cause; a constant turns to 0 (or
+    loses its digits) below the smallest normal number, and c0 = 1e-50 ran as c0 = 0,
+    which a scene file refuses.  Scene files and sweeps refuse such values with these
+    phrases.  (A field's tiny values, a Gaussian's tail, may round to 0 as they are.)"""
+    info = np.finfo(dtype)
+    big = float(info.max)
     a = np.abs(np.asarray(value, dtype=float))
     bad = a[~(a <= big)]
-    if not bad.size:
-        return None
-    return f"{float(np.max(bad)):.4g} is beyond {np.dtype(dtype).name} (largest {big:.4g})"
+    if bad.size:
+        return f"{float(np.max(bad)):.4g} is beyond {np.dtype(dtype).name} (largest {big:.4g})"
+    small = a[(a > 0) & (a < float(info.tiny))] if constant else a[:0]
+    if small.size:
+        return (f"{float(np.min(small)):.4g} is below {np.dtype(dtype).name}'s smallest "
+                f"normal number {float(info.tiny):.4g}")
+    return None
 
 
 @dataclass(frozen=True)

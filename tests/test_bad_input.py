@@ -450,6 +450,9 @@ TANK = os.path.join(ROOT, "cases", "hydrostatic_tank_2d.toml")
     (TG, ["eos.c0=1e39"], "eos.c0: c0 = 1e+39 is beyond float32"),
     (TG, ["effects.physical_viscosity.mu=1e39"],
      "effects.physical_viscosity.mu: mu = 1e+39 is beyond float32"),
+    # 0 in float32: the run went on with c0 = 0, which the scene file refuses as given
+    (TG, ["eos.c0=1e-50"], "eos.c0: c0 = 1e-50 is below float32's smallest normal number "
+                           "1.175e-38"),
     # a typo for 'right': the tank lost its right wall without a word
     (TANK, ['block.1.sides=["left", "left", "bottom"]'], "block[1].sides: side 'left' is "
                                                         "given twice"),
@@ -485,6 +488,11 @@ def test_sweep_values_beyond_the_scenes_dtype(tmp_path, capsys):
     assert ("--param c0: 3e+39 is beyond float32 (largest 3.403e+38); set scene.dtype = "
             "'float64'") in _one_error_line(capsys, rc)
     assert not (tmp_path / "never.h5").exists()
+    # and 1e-50, which is 0 in float32: that member ran as 'ok' with c0 = 0
+    rc = main(["sweep", TG, "--set", "block.0.dx=0.1", "--param", "c0=1e-50,10",
+               "--out", str(tmp_path / "never.h5")])
+    assert ("--param c0: 1e-50 is below float32's smallest normal number 1.175e-38; set "
+            "scene.dtype = 'float64'") in _one_error_line(capsys, rc)
 
 
 def test_outputs_refused_before_the_run(tmp_path, capsys):
