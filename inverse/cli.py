@@ -83,7 +83,7 @@ def _calibrate(args) -> int:
     if args.iterations is not None and args.iterations < 0:  # not the file's key to blame
         return _err(f"--iterations must be >= 0, got {args.iterations}")
     if args.t_end is not None and not (math.isfinite(args.t_end) and args.t_end > 0):
-        return _err(f"--t-end must be positive, got {args.t_end:g}")
+        return _err(f"--t-end must be positive and finite, got {args.t_end:g}")
     ov = {k: v for k, v in (("optimizer.iterations", args.iterations),
                             ("case.t_end", args.t_end)) if v is not None}
     # the history's place is checked before the fit (and the command line's before a twin
@@ -210,15 +210,18 @@ def _sweep(args) -> int:
     if why:
         return _err(why)
     m = len(next(iter(values.values())))
-    header = (lambda spf: f"jaxsph: sweep {sc.name}: {count(m, 'member')} x "  # noqa: E731
-              f"{sc.n_particles} particles, {sc.n_frames} frames x {spf} steps -> {out}")
-    if "h_factor" in values:  # the file's config alone derives another cut-off
-        a = float(values["h_factor"][0])
-        fh = sweep.member_h_max_factor(sc, 1.0)
-        log(f"jaxsph: the members share the scene's cut-off h_max = {sc.cfg.h_max:.6g}; a "
-            f"member's jaxsph run of the file's config keeps it with sph.h_max_factor = "
-            f"{fh:g} / its h_factor (member 0: --set sph.h_factor={a!r} --set "
-            f"sph.h_max_factor={sweep.member_h_max_factor(sc, a)!r})")
+
+    def started(spf):  # once the sweep's own checks have passed
+        log(f"jaxsph: sweep {sc.name}: {count(m, 'member')} x {sc.n_particles} particles, "
+            f"{sc.n_frames} frames x {spf} steps -> {out}")
+        if "h_factor" in values:  # the file's config alone derives another cut-off
+            a = float(values["h_factor"][0])
+            fh = sweep.member_h_max_factor(sc, 1.0)
+            log(f"jaxsph: the members share the scene's cut-off h_max = {sc.cfg.h_max:.6g}; "
+                f"a member's jaxsph run of the file's config keeps it with sph.h_max_factor "
+                f"= {fh:g} / its h_factor (member 0: --set sph.h_factor={a!r} --set "
+                f"sph.h_max_factor={sweep.member_h_max_factor(sc, a)!r})")
+
     # SIGINT / SIGTERM end the sweep after the frame in progress, and the frames done
     # are written (a second signal abandons it at once)
     with stop_requests() as stops:
@@ -226,7 +229,7 @@ def _sweep(args) -> int:
             r = sweep.run_sweep(sc, values, observable=args.observable,
                                 member_batch=args.member_batch, log=log,
                                 interrupted=lambda: bool(stops), fit_dt=not args.scene_dt,
-                                started=lambda spf: log(header(spf)))
+                                started=started)
         except sweep.SweepError as e:
             return _err(str(e))
         sweep.write_hdf5(out, r, config_toml=sweep.scene_as_run(sc, r).toml(),

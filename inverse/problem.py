@@ -446,7 +446,8 @@ def loads(text, *, file="<calibration>", base=None, overrides=None, sets=()) -> 
             raise CalibrationError(f"give two non-zero numbers [coordinate, value] to "
                                    f"multiply the columns by, got {scale!r}", file=file,
                                    key="reference.scale")
-        if isinstance(cols, list) and len(cols) == 2 and cols[0] == cols[1]:
+        if (isinstance(cols, list) and len(cols) == 2 and all(isinstance(c, str) for c in cols)
+                and cols[0] == cols[1]):  # (other columns: read_csv says what to give)
             raise CalibrationError(f"the coordinate and the value are one column "
                                    f"({cols[0]!r}): the fit would match it against itself",
                                    file=file, key="reference.columns")

@@ -403,7 +403,8 @@ def check_values(values: dict, eos_name: str | None = None, dtype: str | None = 
             raise SweepError(f"--param {why}, which no scene file would accept")
         why = None if dtype is None else beyond_dtype(v, dtype, constant=True)
         if why:
-            raise SweepError(f"--param {name}: {why}; set scene.dtype = 'float64'")
+            raise SweepError(f"--param {name}: {why}; " + (
+                "set scene.dtype = 'float64'" if dtype == "float32" else "rescale"))
 
 
 def check_observable(observable: str, cfg) -> None:
@@ -703,9 +704,10 @@ def member_h_max_factor(sc, h_factor: float) -> float:
     the members of an h_factor sweep share the scene's h_max (kappa h_max + skin is the
     neighbour lists' static reach; variable h is capped there), while a scene derives
     h_max = h_max_factor x h_factor x its largest initial spacing."""
-    from jaxsph.scene import default_h_max_factor
-    given = sc.raw.get("sph", {}).get("h_max_factor", default_h_max_factor(sc.cfg.smoothing))
-    return float(given) * float(sc.params.h_factor) / float(h_factor)
+    from jaxsph.scene import DEFAULT_H_FACTOR, default_h_max_factor
+    sph = sc.raw.get("sph", {})  # as the file gives them: params.h_factor may be float32
+    given = sph.get("h_max_factor", default_h_max_factor(sc.cfg.smoothing))
+    return float(given) * float(sph.get("h_factor", DEFAULT_H_FACTOR)) / float(h_factor)
 
 
 def scene_as_run(sc, r: SweepResult):

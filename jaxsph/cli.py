@@ -316,15 +316,18 @@ def out_of_memory(e: BaseException) -> "str | None":
     if not (isinstance(e, MemoryError) or (type(e).__name__ == "JaxRuntimeError"
                                            and "RESOURCE_EXHAUSTED" in text)):
         return None
-    size = re.search(r"allocating (\d+) bytes", text) or re.search(
-        r"allocate (\d+(?:\.\d+)?) ?(GiB|MiB|KiB|B)", text)
+    # XLA's CPU and GPU allocators ('allocating N bytes', 'allocate N bytes',
+    # 'request for 35.25GiB'), numpy's ('allocate 3.2 GiB')
+    size = re.search(r"allocat\w* (\d+) bytes", text) or re.search(
+        r"(\d+(?:\.\d+)?) ?(GiB|MiB|KiB)\b", text)
     asked = ""
     if size and size.lastindex == 1:
         asked = f" ({int(size.group(1)) / 2**30:.3g} GiB in one allocation)"
     elif size:
         asked = f" ({size.group(1)} {size.group(2)} in one allocation)"
-    return (f"out of memory{asked}: the scene is too large for this machine's memory; "
-            f"a coarser dx (fewer particles) or a machine with more memory")
+    return (f"out of memory{asked}: the scene is too large for the memory of this machine "
+            f"(or its accelerator); a coarser dx (fewer particles), fewer members or a "
+            f"smaller --member-batch for a sweep, or more memory")
 
 
 def main(argv=None, *, exit_at_once: bool = False) -> int:
@@ -470,10 +473,19 @@ def _resume_frame_sets(path, sets) -> list:
     return [f"time.output_every={frame!r}"]
 
 
-def config_mismatch(file_config: str, scene_config: str) -> str | None:
+#: the keys that follow from the frame length: a t_end between the file's frames (one the
+#: file already reaches, so nothing runs) sets others, which say nothing of the scene
+#: (rebuild_every is capped at the steps of a frame)
+_FRAME_KEYS = (("time", "steps_per_frame"), ("time", "dt"), ("time", "output_every"),
+               ("sph", "rebuild_every"))
+
+
+def config_mismatch(file_config: str, scene_config: str,
+                    frame_free: bool = False) -> str | None:
     """The first difference between two resolved scenes (TOML text) that forbids a
     resume, as 'key: A in the file, B here', or None.  ``time.t_end`` (and the frame
-    count it implies) may differ: a resume may run further than the first run."""
+    count it implies) may differ: a resume may run further than the first run;
+    ``frame_free``: so may the frame length's keys (:data:`_FRAME_KEYS`)."""
     import tomllib
     a, b = _flat(tomllib.loads(file_config)), _flat(tomllib.loads(scene_config))
     # the dtype first (it changes how every number prints), then user keys, then dt
@@ -481,7 +493,8 @@ def config_mismatch(file_config: str, scene_config: str) -> str | None:
     for k in sorted(set(a) | set(b), key=lambda k: (k != ("scene", "dtype"),
                                                      k[0] == "resolved",
                                                      k == ("time", "dt"), k)):
-        if k in _IGNORED_ON_RESUME or a.get(k) == b.get(k):
+        if k in _IGNORED_ON_RESUME or a.get(k) == b.get(k) or (frame_free
+                                                                and k in _FRAME_KEYS):
             continue
         if k == ("time", "dt") and _same_dt(a.get(k), b.get(k)):
             continue  # another t_end can round t_end / n_frames differently (an ulp)
@@ -545,25 +558,27 @@ def _resume_plan(sc, path):
                          f"{sc.n_particles}")
     import tomllib
     frame = _file_frame(tomllib.loads(config))
+    already = None  # the file reaches t_end: said once the scene is known to be the file's
     if frame and abs(sc.t_frame - frame) > 1e-9 * frame:
         k = sc.t_end / frame  # the frames must stay the file's: dt and steps with them
         done = len(steps) - 1
         if k <= done * (1 + 1e-9):  # before the file's end: nothing to run, whole or not
-            raise _AlreadyDone(f"jaxsph: {path} already holds {_frames(done)} after the "
-                               f"initial one, to t = {done * frame:.6g} (t_end here "
-                               f"{sc.t_end:.6g}); nothing to do: give a later --t-end "
-                               f"to extend it")
-        if abs(k - round(k)) > 1e-9 * max(1.0, k):
+            already = (f"jaxsph: {path} already holds {_frames(done)} after the initial "
+                       f"one, to t = {done * frame:.6g} (t_end here {sc.t_end:.6g}); "
+                       f"nothing to do: give a later --t-end to extend it")
+        elif abs(k - round(k)) > 1e-9 * max(1.0, k):
             near = [q * frame for q in (math.floor(k), math.ceil(k)) if q > done]
             raise ValueError(f"t_end = {sc.t_end:.6g} is not a whole number of the file's "
                              f"frames ({frame:.6g} each): give --t-end "
                              + " or ".join(f"{t:.6g}" for t in near))
-    diff = config_mismatch(config, sc.toml())
+    diff = config_mismatch(config, sc.toml(), frame_free=already is not None)
     if diff:
         raise ValueError(f"the file was written for another scene: {diff}")
     if not (np.array_equal(mass, np.asarray(sc.state.m))
             and np.array_equal(kind, np.asarray(sc.state.kind))):
         raise ValueError("the particle masses or kinds differ from the scene's")
+    if already:
+        raise _AlreadyDone(already)
     ck = read_checkpoint(path)
     sc = _with_file_dt(sc, config)
     done = ck["frames"] - 1
@@ -608,7 +623,7 @@ class _StatusLine:
         pad = " " * max(0, self.width - len(line))
         self.stream.write("\r" + line + pad + ("\n" if final else ""))
         self.stream.flush()
-        self.width, self.open = len(line), not final
+        self.width, self.open = (0, False) if final else (len(line), True)
 
     def end(self):
         """End an open progress line (before a message of its own)."""
@@ -756,6 +771,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             return rc
         finally:
             writer.close()
+            status.end()  # an error raised past here (out of memory) gets a line of its own
     ratio = (f"; largest dt / time-step limit {sim.stats.max_dt_ratio:.3g}"
              if sim.check_dt else "")
     if sim.dt_changes:

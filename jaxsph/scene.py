@@ -475,7 +475,7 @@ def _build(raw: dict, file: str) -> Scene:
     sph = _Table(raw.get("sph", {}), "sph", file)
     kernel = sph.get("kernel", str, "cubic_spline", choices=tuple(KERNELS))
     smoothing = sph.get("smoothing", str, "constant", choices=("constant", "variable"))
-    h_factor = sph.get("h_factor", float, 1.3, positive=True)
+    h_factor = sph.get("h_factor", float, DEFAULT_H_FACTOR, positive=True)
     symm = sph.get("symmetrisation", str, "mean", choices=tuple(SYMMETRISATIONS))
     if symm != "mean" and smoothing == "constant":  # one h for all: nothing to symmetrise
         raise sph.err("symmetrisation", f"{symm!r} pairs two smoothing lengths; with "
@@ -915,13 +915,15 @@ def _sound_speed(spec, gravity, blocks, file):
 #: the most particles one block may hold (and cells the neighbour search may have):
 #: beyond it a typo in dx or h (1e-6 for 1e-2) would exhaust the memory, not run
 MAX_PARTICLES = 10**8
+MAX_CELLS = 10**8
+#: ``sph.h_factor`` when not given (h = 1.3 dx)
+DEFAULT_H_FACTOR = 1.3
 
 
 def default_h_max_factor(smoothing: str) -> float:
     """``sph.h_max_factor`` when not given: 1 for constant h, 1.5 (room for h to grow)
     for variable h."""
     return 1.0 if smoothing == "constant" else 1.5
-MAX_CELLS = 10**8
 
 
 def _sides(t, dim) -> list:
@@ -1438,7 +1440,8 @@ def _prepare(raw, file, name, dim, dtype, lo, hi, periodic, blocks, dx_ref, h_ma
         # c0 = 1e39 is inf in float32 (and mu = 1e300 in any), 1e-50 is 0
         why = beyond_dtype(val, f, constant=True)
         if why:
-            raise SceneError(f"{pname} = {why}; set scene.dtype = 'float64' or rescale",
+            raise SceneError(f"{pname} = {why}; " + ("set scene.dtype = 'float64' or rescale"
+                                                     if dtype == "float32" else "rescale"),
                              file=file, key=_PARAM_KEYS.get(pname, pname))
     params = Params.create(dim, f, h_factor=h_factor, **prm)
     eos = eos_mod.get(eos_name)

@@ -775,7 +775,13 @@ def test_a_simulation_checks_its_dt_before_compiling():
 
 
 @pytest.mark.parametrize("error,asked", [
-    ("xla", " (35.3 GiB in one allocation)"), ("numpy", " (3.2 GiB in one allocation)"),
+    ("RESOURCE_EXHAUSTED: Out of memory allocating 37849551696 bytes.",
+     " (35.3 GiB in one allocation)"),
+    ("RESOURCE_EXHAUSTED: Out of memory while trying to allocate 37849551696 bytes.",
+     " (35.3 GiB in one allocation)"),  # XLA's GPU allocator
+    ("RESOURCE_EXHAUSTED: Failed to allocate request for 35.25GiB (37849551696B) on device "
+     "ordinal 0", " (35.25 GiB in one allocation)"),
+    ("numpy", " (3.2 GiB in one allocation)"),
 ])
 def test_out_of_memory_is_one_line(capsys, monkeypatch, error, asked):
     """A scene too large for the memory (a user's fine 3D dam break: 37.8 GB asked for by
@@ -783,8 +789,7 @@ def test_out_of_memory_is_one_line(capsys, monkeypatch, error, asked):
     ``jaxsph info``.  The errors are raised here as XLA and numpy raise them."""
     import jax
     import jaxsph.scene
-    exc = (jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating "
-                                      "37849551696 bytes.") if error == "xla" else
+    exc = (jax.errors.JaxRuntimeError(error) if error != "numpy" else
            MemoryError("Unable to allocate 3.2 GiB for an array with shape (1000, 1000)"))
 
     def load(*a, **k):
@@ -792,8 +797,9 @@ def test_out_of_memory_is_one_line(capsys, monkeypatch, error, asked):
     monkeypatch.setattr(jaxsph.scene, "load", load)
     rc = main(["info", TG])
     assert _one_error_line(capsys, rc) == (
-        f"jaxsph: error: out of memory{asked}: the scene is too large for this machine's "
-        f"memory; a coarser dx (fewer particles) or a machine with more memory")
+        f"jaxsph: error: out of memory{asked}: the scene is too large for the memory of "
+        f"this machine (or its accelerator); a coarser dx (fewer particles), fewer members "
+        f"or a smaller --member-batch for a sweep, or more memory")
     monkeypatch.setattr(jaxsph.scene, "load",
                         lambda *a, **k: (_ for _ in ()).throw(RuntimeError("other")))
     with pytest.raises(RuntimeError, match="other"):  # any other error is not hidden

@@ -236,5 +236,6 @@ def test_the_progress_line_is_redrawn_whole_and_ended_before_a_message():
     st.show("step 3")
     st.show("step 4", final=True)
     st.end()
+    st.show("x")  # a line of its own: nothing to pad over
     assert buf.getvalue() == ("\rstep 1  ETA 0:100" "\rstep 2  ETA 0:9  " "\n"
-                              "\rstep 3" "\rstep 4\n")
+                              "\rstep 3" "\rstep 4\n" "\rx")

@@ -1108,7 +1108,7 @@ def test_a_float32_scenes_perturbation_takes_a_float64_theta():
 
 @pytest.mark.parametrize("option,message", [
     (["--iterations", "-3"], "jaxsph: error: --iterations must be >= 0, got -3"),
-    (["--t-end", "-1"], "jaxsph: error: --t-end must be positive, got -1"),
+    (["--t-end", "-1"], "jaxsph: error: --t-end must be positive and finite, got -1"),
 ])
 def test_a_bad_command_line_override_is_blamed_on_the_option(capsys, option, message):
     """--iterations -3 was reported as the file's key 'optimizer.iterations', which the

@@ -729,8 +729,7 @@ def test_a_swept_h_factors_member_runs_at_the_sweeps_cut_off(case):
     for a in (0.8 * float(sc.params.h_factor), above * float(sc.params.h_factor)):
         own = load(path, [f"sph.h_factor={a!r}",
                           f"sph.h_max_factor={sweep.member_h_max_factor(sc, a)!r}"])
-        # to the scene's dtype (Taylor-Green float32: its h_factor is rounded to float32)
-        tol = 1e-12 if sc.cfg.dtype == "float64" else 1e-6
-        assert own.cfg.h_max == pytest.approx(sc.cfg.h_max, rel=tol)
+        # to float64 rounding in either dtype (the file's h_factor, not the float32 params')
+        assert own.cfg.h_max == pytest.approx(sc.cfg.h_max, rel=1e-15)
     a = 0.8 * float(sc.params.h_factor)  # the file alone: a cut-off of its own
     assert load(path, [f"sph.h_factor={a!r}"]).cfg.h_max == pytest.approx(0.8 * sc.cfg.h_max)

@@ -364,6 +364,12 @@ def test_resume_keeps_whole_frames_and_the_first_commands_output_every(tmp_path,
                "--resume", a, "--t-end", "0.005"])
     assert rc == 0 and ("already holds 2 frames after the initial one, to t = 0.02 (t_end "
                         "here 0.005); nothing to do") in capsys.readouterr().err
+    # but another scene is refused first, whatever its t_end (a review: it said nothing
+    # to do)
+    rc = main(["run", TG, "--set", "block.0.dx=0.1", "--set", "time.output_every=0.01",
+               "--set", "effects.physical_viscosity.mu=0.5", "--resume", a, "--t-end", "0.005"])
+    assert rc == 2 and ("the file was written for another scene: "
+                        "effects.physical_viscosity.mu") in capsys.readouterr().err
     rc = main(["run", TG, *small, "--set", "time.output_every=0.01", "--resume", a,
                "--t-end", "0.025"])  # only the later frame is offered
     assert rc == 2 and ("t_end = 0.025 is not a whole number of the file's frames (0.01 "
