@@ -562,11 +562,12 @@ def _resume_plan(sc, path):
     if frame and abs(sc.t_frame - frame) > 1e-9 * frame:
         k = sc.t_end / frame  # the frames must stay the file's: dt and steps with them
         done = len(steps) - 1
-        if k <= done * (1 + 1e-9):  # before the file's end: nothing to run, whole or not
+        whole = abs(k - round(k)) <= 1e-9 * max(1.0, k)
+        if not whole and k <= done:  # between frames the file holds: nothing to run
             already = (f"jaxsph: {path} already holds {_frames(done)} after the initial "
                        f"one, to t = {done * frame:.6g} (t_end here {sc.t_end:.6g}); "
                        f"nothing to do: give a later --t-end to extend it")
-        elif abs(k - round(k)) > 1e-9 * max(1.0, k):
+        elif not whole:
             near = [q * frame for q in (math.floor(k), math.ceil(k)) if q > done]
             raise ValueError(f"t_end = {sc.t_end:.6g} is not a whole number of the file's "
                              f"frames ({frame:.6g} each): give --t-end "

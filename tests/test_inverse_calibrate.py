@@ -575,7 +575,7 @@ def test_cli_refuses_before_the_fit_what_would_fail_or_mislead_after_it(tmp_path
             (["--history", str(tmp_path / "h.txt")], "h.txt: this output is written as JSON "
                                                      "or HDF5: give a file name ending in "
                                                      ".json or .h5 or .hdf5"),
-            (["--iterations", "-1"], "optimizer.iterations: must be >= 0, got -1"),
+            (["--iterations", "-1"], "--iterations must be >= 0, got -1"),
             (["--set", "time.t_end=0.001"], "case.t_end: the run's length is [case] t_end "
                                             "(or --t-end) here, not the scene's time.t_end: "
                                             "drop --set time.t_end")):
