@@ -533,6 +533,12 @@ def _with_file_dt(sc, config: str):
                                    sc.params, dt=jnp.asarray(dt, jnp.asarray(old).dtype)))
 
 
+def _nothing_to_do(path, done: int, t_done: float, t_end: float) -> str:
+    return (f"jaxsph: {path} already holds {_frames(done)} after the initial one, to t = "
+            f"{t_done:.6g} (t_end here {t_end:.6g}); nothing to do: give a later --t-end "
+            f"to extend it")
+
+
 class _AlreadyDone(Exception):
     """A resume whose t_end the file already reaches (the message says so; exit 0)."""
 
@@ -564,9 +570,7 @@ def _resume_plan(sc, path):
         done = len(steps) - 1
         whole = abs(k - round(k)) <= 1e-9 * max(1.0, k)
         if not whole and k <= done:  # between frames the file holds: nothing to run
-            already = (f"jaxsph: {path} already holds {_frames(done)} after the initial "
-                       f"one, to t = {done * frame:.6g} (t_end here {sc.t_end:.6g}); "
-                       f"nothing to do: give a later --t-end to extend it")
+            already = _nothing_to_do(path, done, done * frame, sc.t_end)
         elif not whole:
             near = [q * frame for q in (math.floor(k), math.ceil(k)) if q > done]
             raise ValueError(f"t_end = {sc.t_end:.6g} is not a whole number of the file's "
@@ -662,9 +666,7 @@ def _run(sc, args, t0, exit_at_once=False) -> int:
             return 0
         if n_left <= 0:
             done = ck["frames"] - 1
-            log(f"jaxsph: {out} already holds {_frames(done)} after the initial one, to t = "
-                f"{done * sc.t_frame:.6g} (t_end here {sc.t_end:.6g}); nothing to do: give a "
-                f"later --t-end to extend it")
+            log(_nothing_to_do(out, done, done * sc.t_frame, sc.t_end))
             return 0
         resume = _resume_dict(ck)
         try:
